@@ -1,0 +1,15 @@
+r"""jaxps: differentiable JAX photometric stereo for non-Lambertian (m-lobed) surfaces.
+
+Implements Tagare & deFigueiredo, "A theory of photometric stereo for a class of diffuse
+non-Lambertian surfaces", IEEE TPAMI 13(2), 1991: reflectance maps, rendering, the per-pixel
+solve for the normal and $I_{\max}$, uniqueness analysis, normal integration and fitting.
+Conventions: SPEC §1 — x right (columns), y up (against rows), z to the camera, view (0,0,1).
+"""
+
+from . import geometry as geometry
+from . import lights as lights
+from . import reflectance as reflectance
+from ._render import cast_shadows as cast_shadows
+from ._render import render as render
+
+__version__ = "0.1.0"

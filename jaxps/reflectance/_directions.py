@@ -1,0 +1,140 @@
+r"""Principal-direction rules of the m-lobed family (paper §III, eq. 13–15).
+
+Every lobe $j$ of an m-lobed map has, for each light $i_l$, a principal direction $p_{lj}$
+lying in the light's principal plane (the plane of $i_l$ and $r$) with the light's azimuth
+and a zenith $\theta_{lj} \in (0, \pi/2)$. A rule maps a light to that direction.
+
+- *Isotropic* rules: the zenith depends only on the light's zenith,
+  $\theta_{lj} = f_j(\theta_{il})$ ([`LightDirection`][], [`SpecularDirection`][],
+  [`ScaledZenithDirection`][]).
+- *Non-isotropic* rules: the zenith depends on the light's zenith and azimuth,
+  $\theta_{lj} = f_j(\theta_{il}, \phi_{il})$ ([`ZenithFunctionDirection`][]).
+- [`CustomDirection`][] accepts any function of the light; it need not respect the
+  principal plane, and [`check_m_lobed`][jaxps.reflectance.check_m_lobed] reports it if not.
+
+All rules assume the orthographic view $r = (0, 0, 1)$ of SPEC §1 except
+[`SpecularDirection`][], which uses the given view. Zeniths are in radians.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ..geometry import safe_norm, specular_direction
+from ._math import as_float
+
+
+def _direction_from_zenith(light: Array, zenith: Array) -> Array:
+    """Unit vector with the light's azimuth and the given zenith (radians)."""
+    s = safe_norm(light[:2])
+    pos = s > 0
+    e = jnp.where(pos, light[:2] / jnp.where(pos, s, 1.0), jnp.array([1.0, 0.0], light.dtype))
+    return jnp.concatenate([jnp.sin(zenith) * e, jnp.cos(zenith)[None]])
+
+
+def light_zenith_azimuth(light: Array) -> tuple[Array, Array]:
+    """Zenith and azimuth (radians) of a light, with azimuth 0 at the pole."""
+    s = safe_norm(light[:2])
+    theta = jnp.arctan2(s, light[2])
+    pos = s > 0
+    phi = jnp.where(pos, jnp.arctan2(light[1], jnp.where(pos, light[0], 1.0)), 0.0)
+    return theta, phi
+
+
+class AbstractDirection(eqx.Module):
+    """A rule giving the principal direction $p_{lj}$ of a lobe for light $i_l$."""
+
+    is_isotropic: ClassVar[bool] = True
+
+    @abc.abstractmethod
+    def __call__(
+        self, light: Float[Array, " 3"], view: Float[Array, " 3"] | None = None
+    ) -> Float[Array, " 3"]:
+        """Unit principal direction for one light ``(3,)``."""
+
+
+class LightDirection(AbstractDirection):
+    r"""$p = i$: the principal direction of the normal (bulk) and backscatter lobes (eq. 9–11).
+
+    Zenith $\theta_p = \theta_i$.
+    """
+
+    def __call__(self, light, view=None):
+        return jnp.asarray(light)
+
+
+class SpecularDirection(AbstractDirection):
+    r"""$p = n_s = (i + r)/\lVert i + r\rVert$: the forescatter lobe's direction (eq. 5).
+
+    For $r = (0,0,1)$ its zenith is $\theta_i/2$.
+    """
+
+    def __call__(self, light, view=None):
+        return specular_direction(jnp.asarray(light), view)
+
+
+class ScaledZenithDirection(AbstractDirection):
+    r"""Isotropic rule $\theta_p = s\,\theta_i$ with a fixed ``scale`` $s \in (0, 1]$ (or larger,
+    provided $s\,\theta_i < \pi/2$), in the light's principal plane.
+
+    $s = 1/2$ is the specular direction and $s = 1$ the light itself; intermediate values model
+    lobes between the two (paper eq. 15: inner directions lie in the cone of the outer ones).
+    """
+
+    scale: Array = eqx.field(converter=as_float)
+
+    def __call__(self, light, view=None):
+        light = jnp.asarray(light)
+        theta, _ = light_zenith_azimuth(light)
+        return _direction_from_zenith(light, self.scale * theta)
+
+
+class ZenithFunctionDirection(AbstractDirection):
+    r"""A principal direction with zenith $\theta_p = f(\theta_i, \phi_i)$ (radians) and the
+    light's azimuth. ``fn(theta_i, phi_i) -> theta_p`` must be a JAX-traceable function.
+
+    Set ``isotropic=True`` only if ``fn`` ignores ``phi_i``. This is how non-isotropic
+    m-lobed maps (paper §III) are written, e.g.
+    ``ZenithFunctionDirection(lambda t, p: t * (0.5 + 0.1 * jnp.cos(p)), isotropic=False)``.
+    """
+
+    fn: Callable[[Array, Array], Array] = eqx.field(static=True)
+    isotropic: bool = eqx.field(static=True, default=False)
+
+    @property
+    def is_isotropic(self) -> bool:  # type: ignore[override]
+        return self.isotropic
+
+    def __call__(self, light, view=None):
+        light = jnp.asarray(light)
+        theta, phi = light_zenith_azimuth(light)
+        return _direction_from_zenith(light, jnp.asarray(self.fn(theta, phi), light.dtype))
+
+
+class CustomDirection(AbstractDirection):
+    """Any direction rule ``fn(light) -> (3,)`` (normalised here). It is *not* assumed to
+    lie in the principal plane: [`check_m_lobed`][jaxps.reflectance.check_m_lobed] verifies.
+    """
+
+    fn: Callable[[Array], Array] = eqx.field(static=True)
+    isotropic: bool = eqx.field(static=True, default=False)
+
+    @property
+    def is_isotropic(self) -> bool:  # type: ignore[override]
+        return self.isotropic
+
+    def __call__(self, light, view=None):
+        d = jnp.asarray(self.fn(jnp.asarray(light)))
+        return d / jnp.linalg.norm(d)
+
+
+def direction_zenith(direction: AbstractDirection, light: ArrayLike) -> Array:
+    """Zenith (radians) of ``direction(light)``."""
+    p = direction(jnp.asarray(light))
+    return jnp.arctan2(safe_norm(p[:2]), p[2])

@@ -1,0 +1,43 @@
+"""Numerically safe scalar functions used by the lobes (finite values and gradients everywhere)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike
+
+
+def arccos_squared(x: ArrayLike) -> Array:
+    r"""$\arccos(x)^2$ with a finite derivative at $x = 1$.
+
+    $\arccos$ itself has an infinite slope at 1, but its square is smooth there:
+    with $u = (1 - x)/2$, $\arccos(x) = 2\arcsin\sqrt{u}$, so
+    $\arccos(x)^2 = 4u\,h(u)^2$ with $h(u) = \arcsin(\sqrt u)/\sqrt u$ analytic in $u$.
+    For $u < 10^{-3}$ the Taylor series $h = 1 + u/6 + 3u^2/40 + 5u^3/112 + 35u^4/1152$ is used
+    (truncation error < 1e-16), elsewhere the closed form. ``x`` is clipped to $[-1, 1]$.
+    The derivative at $x = 1$ is $-2$.
+    """
+    x = jnp.asarray(x)
+    u = jnp.clip(0.5 * (1.0 - x), 0.0, 1.0)
+    small = u < 1e-3
+    u_big = jnp.where(small, 0.25, u)
+    s = jnp.sqrt(u_big)
+    h_big = jnp.arcsin(s) / s
+    h_small = 1.0 + u * (1.0 / 6.0 + u * (3.0 / 40.0 + u * (5.0 / 112.0 + u * (35.0 / 1152.0))))
+    h = jnp.where(small, h_small, h_big)
+    return 4.0 * u * h * h
+
+
+def positive_power(x: ArrayLike, c: ArrayLike) -> Array:
+    r"""$\max(x, 0)^c$ with finite gradients (0 where $x \le 0$), for $c > 0$."""
+    x = jnp.asarray(x)
+    pos = x > 0
+    xs = jnp.where(pos, x, 1.0)
+    return jnp.where(pos, jnp.exp(c * jnp.log(xs)), 0.0)
+
+
+def as_float(x: ArrayLike) -> Array:
+    """Convert a parameter to a floating JAX array (float32 by default, float64 under x64)."""
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x

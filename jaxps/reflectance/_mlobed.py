@@ -1,0 +1,171 @@
+r"""The m-lobed reflectance maps of Tagare & deFigueiredo (1991), §III eq. (13)–(15).
+
+$$
+R(i_l, n, r) = \begin{cases}
+\sum_{j=1}^{m-1} \rho_j\,\Phi_j(p_{lj}^\top n) + b & i_l^\top n > 0 \\
+0 & \text{otherwise (self-shadow)}
+\end{cases} \tag{14}
+$$
+
+with principal directions $p_{lj}$ in the principal plane of $i_l$, zeniths
+$0 < \theta_{l1} < \dots < \theta_{l,m-1} < \pi/2$, positive increasing profiles $\Phi_j$,
+albedos $\rho_j > 0$ and backscatter constant $b \ge 0$ (the paper's backscatter lobe, eq. 11).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._base import AbstractReflectanceMap
+from ._directions import LightDirection
+from ._lobes import (
+    AbstractLobe,
+    NormalLobe,
+    PhongLobe,
+    TorranceSparrowLobe,
+    TrowbridgeReitzLobe,
+    _check_param,
+)
+from ._math import as_float
+
+
+class AbstractMLobedMap(AbstractReflectanceMap):
+    """Base of every m-lobed map: subclasses provide ``lobes`` and ``backscatter``.
+
+    ``m`` counts the lobes plus the backscatter term, as in the paper (a Lambertian map is
+    the case m = 2 with b = 0).
+    """
+
+    is_m_lobed = True
+
+    @property
+    def lobes(self) -> tuple[AbstractLobe, ...]:
+        raise NotImplementedError
+
+    @property
+    def backscatter(self) -> Array:
+        raise NotImplementedError
+
+    @property
+    def m(self) -> int:
+        return len(self.lobes) + 1
+
+    @property
+    def is_isotropic(self) -> bool:
+        """True when every lobe's principal-direction zenith depends on the light zenith only."""
+        return all(lobe.direction.is_isotropic for lobe in self.lobes)
+
+    def principal_directions(self, light: Float[Array, " 3"], view=None) -> Float[Array, "m1 3"]:
+        """The ``m − 1`` principal directions $p_{lj}$ of one light, stacked ``(m − 1, 3)``."""
+        return jnp.stack([lobe.principal_direction(light, view) for lobe in self.lobes])
+
+    def __call__(self, light, normal, view=None):
+        light = jnp.asarray(light)
+        normal = jnp.asarray(normal)
+        lit = jnp.dot(light, normal) > 0
+        total = self.backscatter + sum(lobe(light, normal, view) for lobe in self.lobes)
+        return jnp.where(lit, total, jnp.zeros_like(total))
+
+
+class MLobedMap(AbstractMLobedMap):
+    r"""A general m-lobed map (eq. 14): a tuple of lobes plus the backscatter constant $b$.
+
+    ```python
+    >>> import jaxps.reflectance as rf
+    >>> rmap = rf.MLobedMap((rf.TorranceSparrowLobe(1.0, 2.578), rf.NormalLobe(0.5)), 0.0)
+    >>> rmap.m
+    3
+
+    ```
+    """
+
+    lobe_terms: tuple[AbstractLobe, ...]
+    b: Array = eqx.field(converter=as_float, default=0.0)
+
+    def __init__(self, lobes, backscatter=0.0):
+        lobes = tuple(lobes)
+        if len(lobes) == 0:
+            raise ValueError("MLobedMap needs at least one lobe (m >= 2)")
+        for lobe in lobes:
+            if not isinstance(lobe, AbstractLobe):
+                raise TypeError(
+                    f"MLobedMap lobes must be jaxps.reflectance lobes, got {type(lobe).__name__}"
+                )
+        self.lobe_terms = lobes
+        self.b = as_float(backscatter)
+
+    def __check_init__(self):
+        _check_param(self.b, "backscatter", "MLobedMap", low=0.0, low_open=False)
+
+    @property
+    def lobes(self):
+        return self.lobe_terms
+
+    @property
+    def backscatter(self):
+        return self.b
+
+
+class Lambertian(AbstractMLobedMap):
+    r"""Lambertian map $R = \rho\, i^\top n$ for $i^\top n > 0$, else 0: the one-lobe member
+    (m = 2, $p = i$, $\Phi = $ identity, $b = 0$)."""
+
+    albedo: Array = eqx.field(converter=as_float, default=1.0)
+
+    def __check_init__(self):
+        _check_param(self.albedo, "albedo", "Lambertian", low=0.0, low_open=False)
+
+    @property
+    def lobes(self):
+        return (NormalLobe(self.albedo, LightDirection()),)
+
+    @property
+    def backscatter(self):
+        return jnp.zeros_like(self.albedo)
+
+    def __call__(self, light, normal, view=None):
+        c = jnp.dot(jnp.asarray(light), jnp.asarray(normal))
+        return self.albedo * jnp.maximum(c, 0.0)
+
+
+def three_lobed(
+    forescatter: AbstractLobe, rho_norm: float = 0.5, rho_bsc: float = 0.0
+) -> MLobedMap:
+    r"""The physical three-lobed map of eq. (11):
+    $R = \rho_{fsc}\Phi(n_s^\top n) + \rho_{norm}\, i^\top n + \rho_{bsc}$ when lit, else 0.
+
+    ``forescatter`` carries $\rho_{fsc}$ and $\Phi$ (a Phong, Torrance–Sparrow or
+    Trowbridge–Reitz lobe around $n_s$).
+    """
+    return MLobedMap((forescatter, NormalLobe(rho_norm)), rho_bsc)
+
+
+def tagare_eq12(
+    rho_fsc: float = 1.0, rho_norm: float = 0.5, rho_bsc: float = 0.0, c: float = 2.578
+) -> MLobedMap:
+    r"""The map the paper fitted to its real sphere, eq. (12):
+
+    $$R = \rho_{fsc}\exp\!\bigl(-(c\,\arccos(n_s^\top n))^2\bigr) + \rho_{norm}\,i^\top n
+    + \rho_{bsc},\quad \rho_{fsc}=1,\ \rho_{norm}=0.5,\ \rho_{bsc}=0,\ c=2.578$$
+
+    (zero in self-shadow). It is not normalised: its maximum is about 1.37, so treat
+    $I_{\max}$ as a free scale. Under the 25° three-light rig the normals of zenith 50° and
+    20.83° at azimuth 0 give proportional intensity vectors (paper §VIII).
+    """
+    return three_lobed(TorranceSparrowLobe(rho_fsc, c), rho_norm, rho_bsc)
+
+
+def phong_three_lobed(
+    rho_fsc: float = 1.0, rho_norm: float = 0.5, rho_bsc: float = 0.0, exponent: float = 20.0
+) -> MLobedMap:
+    """Eq. (11) with a Phong forescatter lobe $(n_s^\\top n)^c$ (default parameters)."""
+    return three_lobed(PhongLobe(rho_fsc, exponent), rho_norm, rho_bsc)
+
+
+def trowbridge_reitz_three_lobed(
+    rho_fsc: float = 1.0, rho_norm: float = 0.5, rho_bsc: float = 0.0, c: float = 0.3
+) -> MLobedMap:
+    """Eq. (11) with a Trowbridge–Reitz forescatter lobe (default parameters)."""
+    return three_lobed(TrowbridgeReitzLobe(rho_fsc, c), rho_norm, rho_bsc)
