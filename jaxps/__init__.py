@@ -11,5 +11,11 @@ from . import lights as lights
 from . import reflectance as reflectance
 from ._render import cast_shadows as cast_shadows
 from ._render import render as render
+from . import solver as solver
+from .solver import LambertianResult as LambertianResult
+from .solver import SolveResult as SolveResult
+from .solver import Status as Status
+from .solver import lambertian_ls as lambertian_ls
+from .solver import solve as solve
 
 __version__ = "0.1.0"

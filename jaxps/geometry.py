@@ -25,6 +25,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 __all__ = [
     "VIEW",
+    "dot3",
     "unit_from_angles",
     "angles_from_unit",
     "normal_from_gradient",
@@ -37,6 +38,17 @@ __all__ = [
 
 #: The view vector r = (0, 0, 1) of the orthographic camera (SPEC §1).
 VIEW = (0.0, 0.0, 1.0)
+
+
+def dot3(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "..."]:
+    """Dot product over the last axis of length 3, written out as ``a0*b0 + a1*b1 + a2*b2``.
+
+    Unlike ``jnp.dot`` (a ``dot_general``, which XLA:CPU emits as a separate library call
+    under ``vmap``), this is elementwise and fuses with the surrounding computation.
+    """
+    a = jnp.asarray(a)
+    b = jnp.asarray(b)
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def safe_norm(x: Float[Array, "... d"], axis: int = -1, keepdims: bool = False) -> Array:
@@ -110,7 +122,9 @@ def specular_direction(
     $\theta_i/2$ and the light's azimuth. Well defined for every light in the upper hemisphere.
     """
     light = jnp.asarray(light)
-    r = jnp.asarray(VIEW if view is None else view, dtype=light.dtype)
+    light, r = jnp.broadcast_arrays(
+        light, jnp.asarray(VIEW if view is None else view, dtype=light.dtype)
+    )
     h = light + r
     return h / jnp.linalg.norm(h, axis=-1, keepdims=True)
 
@@ -138,8 +152,7 @@ def angular_error_deg(
     Uses $\operatorname{atan2}(\lVert a\times b\rVert, a\cdot b)$, accurate for tiny angles
     (unlike ``arccos`` of the dot product).
     """
-    a = jnp.asarray(a)
-    b = jnp.asarray(b)
+    a, b = jnp.broadcast_arrays(jnp.asarray(a), jnp.asarray(b))
     cross = safe_norm(jnp.cross(a, b))
     dot = jnp.sum(a * b, axis=-1)
     return jnp.degrees(jnp.arctan2(cross, dot))

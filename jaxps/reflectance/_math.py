@@ -6,6 +6,33 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
 
+# Degree-8 least-squares (Chebyshev) fit of h(u) = asin(sqrt(u))/sqrt(u) on [0, 1/2]:
+# |relative error| < 7e-9, below float32 resolution. Used by the float32 path.
+_H_COEFFS = (
+    1.0000000050292353,
+    0.16666578747077299,
+    0.07503731118511607,
+    0.043977270669110745,
+    0.03650156608141869,
+    -0.009285539821563325,
+    0.11148437703609798,
+    -0.13961783087986512,
+    0.12518103690771276,
+)
+
+
+def _arccos_squared_f32(x: Array) -> Array:
+    t = jnp.clip(jnp.abs(x), 0.0, 1.0)
+    u = 0.5 * (1.0 - t)  # in [0, 1/2]
+    h = jnp.asarray(_H_COEFFS[-1], x.dtype)
+    for c in _H_COEFFS[-2::-1]:
+        h = h * u + c
+    pos_sq = 4.0 * u * h * h  # arccos(|x|)^2
+    neg = x < 0
+    a = 2.0 * jnp.sqrt(jnp.where(neg, u, 1.0)) * h  # arccos(|x|), only used for x < 0
+    return jnp.where(neg, (jnp.pi - a) ** 2, pos_sq)
+
+
 def arccos_squared(x: ArrayLike) -> Array:
     r"""$\arccos(x)^2$ with a finite derivative at $x = 1$.
 
@@ -13,11 +40,16 @@ def arccos_squared(x: ArrayLike) -> Array:
     with $u = (1 - x)/2$, $\arccos(x) = 2\arcsin\sqrt{u}$, so
     $\arccos(x)^2 = 4u\,h(u)^2$ with $h(u) = \arcsin(\sqrt u)/\sqrt u$ analytic in $u$.
     For $u < 10^{-3}$ the Taylor series $h = 1 + u/6 + 3u^2/40 + 5u^3/112 + 35u^4/1152$ is used
-    (truncation error < 1e-16), elsewhere the closed form. ``x`` is clipped to $[-1, 1]$.
-    The derivative at $x = 1$ is $-2$.
+    (truncation error < 1e-16), elsewhere the closed form. The derivative at $x = 1$ is $-2$.
+
+    $u$ is clipped to $[-10^{-3}, 1]$, i.e. $x \in [-1, 1.002]$: slightly above 1 (where
+    rounding puts $n_s^\top n$ for $n \approx n_s$) the series continues the function
+    analytically ($-\operatorname{arccosh}(x)^2$), so value and slope stay continuous
+    through $x = 1$; a clip at exactly $x = 1$ would halve the derivative there and zero it
+    just above.
     """
     x = jnp.asarray(x)
-    u = jnp.clip(0.5 * (1.0 - x), 0.0, 1.0)
+    u = jnp.clip(0.5 * (1.0 - x), -1e-3, 1.0)
     small = u < 1e-3
     u_big = jnp.where(small, 0.25, u)
     s = jnp.sqrt(u_big)

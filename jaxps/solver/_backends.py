@@ -1,0 +1,94 @@
+r"""Library backends: vmapped per-pixel ``optimistix.LevenbergMarquardt`` and
+``jaxopt.LevenbergMarquardt``.
+
+Both solve the same weighted least-squares problem as the fused solver, in the unknowns
+$x = (p, q, \log s)$ for eq. (16) (so $I_{\max} = e^{x_3} > 0$) or $x = (p, q)$ for eq. (17).
+They are exact and general but slow on images (a vmapped ``while_loop`` runs every pixel to
+the slowest one; see PERFORMANCE-NOTES), and serve as references and benchmark baselines.
+jaxopt is imported lazily: it warns that it is no longer maintained.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+
+from ._problem import model
+
+
+def _residual_log(x, args):
+    rmap, lights, images, sw, imax = args
+    g = x[:2]
+    s = jnp.exp(x[2]) if imax is None else imax
+    return sw * (s * model(rmap, lights, g) - images)
+
+
+def _to_log(x0, s0, imax):
+    if imax is None:
+        return jnp.concatenate([x0, jnp.log(jnp.maximum(s0, 1e-12))[None]])
+    return x0
+
+
+def optimistix_solve(rmap, lights, images, sw, imax, g0, s0, *, max_steps, rtol, atol):
+    """Per-pixel ``optimistix.least_squares`` with ``LevenbergMarquardt``, vmapped.
+
+    Returns ``(g (N,2), s (N,), converged (N,), steps (N,))``.
+    """
+    import optimistix as optx
+
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+
+    def one(im, w, im_max, g_init, s_init):
+        x0 = _to_log(g_init, s_init, im_max)
+        sol = optx.least_squares(
+            _residual_log,
+            solver,
+            x0,
+            args=(rmap, lights, im, w, im_max),
+            max_steps=max_steps,
+            throw=False,
+        )
+        x = sol.value
+        s = jnp.exp(x[2]) if im_max is None else im_max
+        return x[:2], s, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+    # optimistix warns that LM's normal-equation solve materialises the (tiny) Jacobian.
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*requires materialization.*")
+        if imax is None:
+            return jax.vmap(lambda im, w, g, s: one(im, w, None, g, s))(images, sw, g0, s0)
+        return jax.vmap(one)(images, sw, imax, g0, s0)
+
+
+def jaxopt_solve(rmap, lights, images, sw, imax, g0, s0, *, max_steps, tol):
+    """Per-pixel ``jaxopt.LevenbergMarquardt`` (Cholesky solve), vmapped.
+
+    jaxopt's default stopping rule (gradient norm < 1e-6) is unreachable in float32 for many
+    pixels, so ``tol`` defaults to a looser, float32-aware value in [`jaxps.solve`][].
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import jaxopt
+
+    def one(im, w, im_max, g_init, s_init):
+        x0 = _to_log(g_init, s_init, im_max)
+        lm = jaxopt.LevenbergMarquardt(
+            residual_fun=lambda x: _residual_log(x, (rmap, lights, im, w, im_max)),
+            maxiter=max_steps,
+            tol=tol,
+            solver="cholesky",
+            implicit_diff=False,
+        )
+        res = lm.run(x0)
+        x = res.params
+        s = jnp.exp(x[2]) if im_max is None else im_max
+        converged = res.state.iter_num < max_steps
+        return x[:2], s, converged, res.state.iter_num
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if imax is None:
+            return jax.vmap(lambda im, w, g, s: one(im, w, None, g, s))(images, sw, g0, s0)
+        return jax.vmap(one)(images, sw, imax, g0, s0)

@@ -1,0 +1,536 @@
+r"""[`jaxps.solve`][]: per-pixel photometric stereo for any reflectance map.
+
+Unnormalized (``imax=None``), eq. (16): $I_l = I_{\max} R(i_l, n)$, unknowns $n$ and
+$I_{\max} > 0$. Normalized (``imax`` given), eq. (17): $I_l / I_{\max} = R(i_l, n)$, unknown
+$n$. The paper solves (17) with Levenberg–Marquardt (§VIII); jaxps does the same for both.
+
+Pipeline per pixel:
+
+1. **Usable observations**: finite, non-negative values; above ``shadow_threshold`` (dark
+   observations are taken as shadowed and dropped) and below ``saturation``. Fewer than
+   ``min_lights`` usable observations → ``TOO_FEW_LIGHTS`` (or ``SATURATED``); any NaN,
+   inf or negative value → ``INVALID_INPUT``; outside ``mask`` → ``MASKED``.
+2. **Initialisation** by Lambertian least squares on the usable observations.
+3. **Levenberg–Marquardt** in the pole-free gradient chart $g = (p, q)$ with $I_{\max}$
+   eliminated by variable projection and clipped positive ([`jaxps.solver._problem`]).
+   Backends: ``"fused"`` (jaxps' batched LM, the default, fast), ``"optimistix"``,
+   ``"jaxopt"`` (vmapped library solvers).
+4. **Safeguard** (``multistart=True``): a second LM run from the best of a few alternative
+   starts away from the first solution. The better solution is kept (``result.restarted``
+   marks pixels where the restart won). If both explain the data equally well but are more
+   than ``ambiguity_angle_deg`` apart, the pixel is ``AMBIGUOUS`` — this is Theorem 6.1's
+   non-uniqueness seen per pixel. A locally singular Jacobian
+   $[R,\ \partial R/\partial p,\ \partial R/\partial q]$ (normalised Gram determinant below
+   ``identifiability_tol``) is also ``AMBIGUOUS``.
+5. **Uncertainty** from the Gauss–Newton approximation: $\mathrm{Cov}(x) = \hat\sigma^2
+   (J^\top J)^{-1}$, $\hat\sigma^2 = 2C/(n_{used} - d)$ (or ``noise_std``²), propagated to
+   the normal's angular standard deviation and to $I_{\max}$.
+
+Gradients of the outputs with respect to the map's parameters, the lights, the images and a
+known ``imax`` are given by the implicit function theorem ([`jaxps.solver._implicit`]), not
+by unrolling iterations, whenever ``solve`` is called under a JAX transformation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ..geometry import angular_error_deg
+from ..lights import is_concrete, validate
+from ..reflectance import AbstractReflectanceMap
+from ._backends import jaxopt_solve, optimistix_solve
+from ._fused import fused_lm
+from ._implicit import implicit_solution
+from ._lambertian import solve3x3_sym
+from ._problem import model, model_and_jacobian, normal_of
+from ._status import Status, status_counts
+
+__all__ = ["solve", "SolveResult"]
+
+_BACKENDS = ("fused", "optimistix", "jaxopt")
+
+
+class SolveResult(eqx.Module):
+    """Per-pixel solution of [`jaxps.solve`][] (pixel shape ``S``, e.g. ``(H, W)``)."""
+
+    normals: Float[Array, "*S 3"]
+    """Unit normals in the SPEC §1 frame; the zero vector where nothing was solved
+    (``MASKED``, ``TOO_FEW_LIGHTS``, ``SATURATED``, ``INVALID_INPUT``)."""
+    imax: Float[Array, "*S"]
+    """$I_{\\max}$: estimated (eq. 16) or the given value (eq. 17); 0 where not solved."""
+    ok: Bool[Array, "*S"]
+    """True where ``status == CONVERGED``: the solution is trustworthy."""
+    status: Int[Array, "*S"]
+    """[`Status`][jaxps.Status] codes (int8)."""
+    residual: Float[Array, "*S"]
+    """RMS residual over the used observations, in image intensity units."""
+    n_used: Int[Array, "*S"]
+    """Number of usable observations (lit, unsaturated, valid)."""
+    iterations: Int[Array, "*S"]
+    """LM iterations until convergence (of the kept start)."""
+    normal_std_deg: Float[Array, "*S"]
+    """Gauss–Newton angular standard deviation of the normal, degrees."""
+    imax_std: Float[Array, "*S"]
+    """Gauss–Newton standard deviation of $I_{\\max}$ (0 for eq. 17)."""
+    identifiability: Float[Array, "*S"]
+    """Normalised Gram determinant of the local Jacobian, in [0, 1]; near 0 = locally
+    ambiguous (Theorem 6.1's $J \\approx 0$)."""
+    restarted: Bool[Array, "*S"]
+    """True where the multi-start safeguard found a better solution than the first run."""
+    backend: str = eqx.field(static=True, default="fused")
+    normalized: bool = eqx.field(static=True, default=False)
+
+    def summary(self) -> dict[str, int]:
+        """Pixel counts per status, e.g. ``{"CONVERGED": 4000, "MASKED": 96}``."""
+        return status_counts(self.status)
+
+    def angular_error_deg(self, normals_true: ArrayLike) -> Array:
+        """Angle in degrees between the solution and ``normals_true`` (NaN where not ok)."""
+        err = angular_error_deg(self.normals, jnp.asarray(normals_true, self.normals.dtype))
+        return jnp.where(self.ok, err, jnp.nan)
+
+
+# ----------------------------------------------------------------------------- core (pure JAX)
+
+
+def _alt_starts(g, dtype):
+    """Alternative starting gradients around a solution ``g (N, 2)``: ``(N, C, 2)``.
+
+    Same azimuth with the zenith moved by ±15°, ±30°, and five fixed directions.
+    """
+    n = jax.vmap(normal_of)(g)
+    theta = jnp.arctan2(jnp.linalg.norm(n[:, :2], axis=1), n[:, 2])
+    phi = jnp.arctan2(n[:, 1], n[:, 0])
+    offs = jnp.deg2rad(jnp.asarray([-30.0, -15.0, 15.0, 30.0], dtype))
+    zen = jnp.clip(theta[:, None] + offs[None, :], 0.0, jnp.deg2rad(75.0))
+    t = jnp.tan(zen)
+    same_az = jnp.stack([-t * jnp.cos(phi)[:, None], -t * jnp.sin(phi)[:, None]], axis=-1)
+    fixed_az = jnp.deg2rad(jnp.asarray([0.0, 90.0, 180.0, 270.0], dtype))
+    tf = jnp.tan(jnp.deg2rad(jnp.asarray(45.0, dtype)))
+    fixed = jnp.stack([-tf * jnp.cos(fixed_az), -tf * jnp.sin(fixed_az)], axis=-1)
+    fixed = jnp.concatenate([fixed, jnp.zeros((1, 2), dtype)], axis=0)
+    fixed = jnp.broadcast_to(fixed[None], (g.shape[0],) + fixed.shape)
+    return jnp.concatenate([same_az, fixed], axis=1)
+
+
+def _reduced_cost(rmap, lights, g, images, sw, imax):
+    r = model(rmap, lights, g)
+    rw = sw * r
+    iw = sw * images
+    if imax is None:
+        rr = jnp.sum(rw * rw)
+        s = jnp.maximum(jnp.where(rr > 0, jnp.sum(rw * iw) / jnp.where(rr > 0, rr, 1.0), 0.0), 0.0)
+    else:
+        s = imax
+    e = s * rw - iw
+    return 0.5 * jnp.sum(e * e)
+
+
+def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts):
+    if backend == "fused":
+        st = fused_lm(
+            rmap,
+            lights,
+            images,
+            sw,
+            imax,
+            g0,
+            n_iter=opts["max_steps"],
+            max_rotation=opts["max_rotation"],
+            xtol=opts["xtol"],
+        )
+        return st.g, st.s, st.cost, st.done, st.iters
+    s0 = jnp.ones(g0.shape[0], images.dtype)
+    if imax is None:
+        # Variable-projection start for I_max.
+        r0 = jax.vmap(lambda g: model(rmap, lights, g))(g0) * sw
+        rr = jnp.sum(r0 * r0, axis=1)
+        s0 = jnp.where(rr > 0, jnp.sum(r0 * images * sw, axis=1) / jnp.where(rr > 0, rr, 1.0), 1.0)
+        s0 = jnp.maximum(s0, 1e-6)
+    if backend == "optimistix":
+        g, s, conv, steps = optimistix_solve(
+            rmap, lights, images, sw, imax, g0, s0,
+            max_steps=opts["library_max_steps"], rtol=opts["library_rtol"], atol=opts["library_atol"],
+        )
+    else:
+        g, s, conv, steps = jaxopt_solve(
+            rmap, lights, images, sw, imax, g0, s0,
+            max_steps=opts["library_max_steps"], tol=opts["library_tol"],
+        )
+    if imax is None:
+        cost = jax.vmap(lambda gg, im, w: _reduced_cost(rmap, lights, gg, im, w, None))(g, images, sw)
+    else:
+        cost = jax.vmap(lambda gg, im, w, m: _reduced_cost(rmap, lights, gg, im, w, m))(g, images, sw, imax)
+    return g, s, cost, conv, steps.astype(jnp.int32)
+
+
+def _lambertian_start(lights, images, sw):
+    w = sw * sw
+    m = jnp.einsum("nk,ki,kj->nij", w, lights, lights)
+    b = jnp.einsum("nk,nk,ki->ni", w, images, lights)
+    nt, good = solve3x3_sym(m, b)
+    nt = jnp.where(good[:, None], nt, jnp.asarray([0.0, 0.0, 1.0], images.dtype))
+    # Keep the start visible and away from grazing (zenith <= ~80°).
+    nz = jnp.maximum(nt[:, 2], 0.18 * jnp.linalg.norm(nt[:, :2], axis=1) + 1e-12)
+    nt = nt.at[:, 2].set(nz)
+    return jnp.stack([-nt[:, 0] / nz, -nt[:, 1] / nz], axis=1)
+
+
+def _solve_core(rmap, lights, images, sw, imax, active, opts):
+    """Solve ``N`` pixels. ``images, sw (N, K)``; ``imax (N,)`` or None; ``active (N,)``."""
+    dtype = images.dtype
+    backend = opts["backend"]
+    g0 = _lambertian_start(lights, images, sw)
+    g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g0, opts)
+    restarted = jnp.zeros(g.shape[0], bool)
+    ambiguous = jnp.zeros(g.shape[0], bool)
+    if opts["multistart"]:
+        cands = _alt_starts(g, dtype)  # (N, C, 2)
+        n_first = jax.vmap(normal_of)(g)
+        n_c = jax.vmap(jax.vmap(normal_of))(cands)
+        far = angular_error_deg(n_c, n_first[:, None, :]) > opts["restart_min_angle_deg"]
+        if imax is None:
+            cc = jax.vmap(
+                lambda gs, im, w: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, None))(gs)
+            )(cands, images, sw)
+        else:
+            cc = jax.vmap(
+                lambda gs, im, w, m: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, m))(gs)
+            )(cands, images, sw, imax)
+        cc = jnp.where(far & jnp.isfinite(cc), cc, jnp.inf)
+        best = jnp.argmin(cc, axis=1)
+        g_alt0 = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
+        g2, s2, cost2, done2, iters2 = _run_backend(backend, rmap, lights, images, sw, imax, g_alt0, opts)
+        better = jnp.isfinite(cost2) & (cost2 < cost * (1.0 - 1e-4)) & (cost2 < cost - 1e-30)
+        scale = jnp.sum(images * images * sw * sw, axis=1) / jnp.maximum(jnp.sum(sw * sw, axis=1), 1.0)
+        floor = 0.5 * jnp.sum(sw * sw, axis=1) * (opts["ambiguity_rtol"] ** 2) * scale
+        c_best = jnp.minimum(cost, cost2)
+        c_other = jnp.maximum(cost, cost2)
+        both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
+        apart = angular_error_deg(jax.vmap(normal_of)(g2), n_first) > opts["ambiguity_angle_deg"]
+        ambiguous = both_fit & apart & done & done2
+        restarted = better
+        g = jnp.where(better[:, None], g2, g)
+        s = jnp.where(better, s2, s)
+        cost = jnp.where(better, cost2, cost)
+        done = jnp.where(better, done2, done)
+        iters = jnp.where(better, iters2, iters)
+
+    # Differentiable re-attachment of the solution (implicit function theorem).
+    x = g if imax is None else g
+    if imax is None:
+        x = jnp.concatenate([g, s[:, None]], axis=1)
+    x = implicit_solution((rmap, lights, images, imax), jax.lax.stop_gradient(x), sw)
+    g = x[:, :2]
+    s = x[:, 2] if imax is None else imax
+
+    # Local Jacobian, uncertainty, identifiability.
+    r, d = jax.vmap(lambda gg: model_and_jacobian(rmap, lights, gg))(jax.lax.stop_gradient(g))
+    s_ng = jax.lax.stop_gradient(s)
+    rw = r * sw
+    dw = d * sw[:, :, None]
+    n_used = jnp.sum(sw > 0, axis=1)
+    if imax is None:
+        jfull = jnp.concatenate([s_ng[:, None, None] * dw, rw[:, :, None]], axis=2)  # (N,K,3)
+        n_par = 3
+    else:
+        jfull = s_ng[:, None, None] * dw
+        n_par = 2
+    gram = jnp.einsum("nki,nkj->nij", jfull, jfull)
+    diag = jnp.diagonal(gram, axis1=1, axis2=2)
+    dsq = jnp.sqrt(jnp.maximum(diag, 1e-300 if dtype == jnp.float64 else 1e-30))
+    gram_n = gram / (dsq[:, :, None] * dsq[:, None, :])
+    ident = jnp.clip(jnp.linalg.det(gram_n), 0.0, 1.0)
+    dof = jnp.maximum(n_used - n_par, 1)
+    sigma2 = 2.0 * jax.lax.stop_gradient(cost) / dof
+    if opts["noise_std"] is not None:
+        sigma2 = jnp.full_like(sigma2, opts["noise_std"] ** 2)
+    eye = jnp.eye(n_par, dtype=dtype)
+    cov = jnp.linalg.inv(gram + 1e-12 * jnp.trace(gram, axis1=1, axis2=2)[:, None, None] * eye) * sigma2[:, None, None]
+    jn = jax.vmap(jax.jacfwd(normal_of))(jax.lax.stop_gradient(g))  # (N, 3, 2)
+    cov_n = jnp.einsum("nia,nab,njb->nij", jn, cov[:, :2, :2], jn)
+    normal_std = jnp.degrees(jnp.sqrt(jnp.maximum(jnp.trace(cov_n, axis1=1, axis2=2), 0.0)))
+    imax_std = jnp.sqrt(jnp.maximum(cov[:, 2, 2], 0.0)) if imax is None else jnp.zeros_like(normal_std)
+    ambiguous = ambiguous | (ident < opts["identifiability_tol"])
+
+    normals = jax.vmap(normal_of)(g)
+    finite = jnp.all(jnp.isfinite(normals), axis=1) & jnp.isfinite(s)
+    status = jnp.where(done, int(Status.CONVERGED), int(Status.MAX_STEPS))
+    status = jnp.where(ambiguous, int(Status.AMBIGUOUS), status)
+    status = jnp.where(finite, status, int(Status.NONFINITE))
+    residual = jnp.sqrt(2.0 * jax.lax.stop_gradient(cost) / jnp.maximum(n_used, 1))
+    out = dict(
+        normals=normals, imax=s, status=status, residual=residual, iterations=iters,
+        normal_std_deg=normal_std, imax_std=imax_std, identifiability=ident, restarted=restarted,
+    )
+    # Inactive pixels: zero out.
+    out["normals"] = jnp.where(active[:, None], out["normals"], 0.0)
+    out["imax"] = jnp.where(active, out["imax"], 0.0)
+    for k in ("residual", "normal_std_deg", "imax_std", "identifiability"):
+        out[k] = jnp.where(active, out[k], 0.0)
+    out["iterations"] = jnp.where(active, out["iterations"], 0)
+    out["restarted"] = out["restarted"] & active
+    return out
+
+
+_solve_core_jit = eqx.filter_jit(_solve_core)
+
+
+# ----------------------------------------------------------------------------- input handling
+
+
+def _prepare(images, lights, imax, mask, shadow_threshold, saturation, min_lights):
+    images = jnp.asarray(images)
+    if not jnp.issubdtype(images.dtype, jnp.floating):
+        images = images.astype(jnp.result_type(float))
+    lights = validate(lights, min_lights=3).astype(images.dtype)
+    k = lights.shape[0]
+    if images.ndim < 2 or images.shape[0] != k:
+        raise ValueError(
+            f"solve: images must have shape (K, H, W) or (K, N) with K = {k} (one image per "
+            f"light), got {tuple(images.shape)}"
+        )
+    shape = images.shape[1:]
+    if is_concrete(lights):
+        lv = np.asarray(lights, dtype=float)
+        sv = np.linalg.svd(lv, compute_uv=False)
+        if sv[-1] < 1e-6 * sv[0]:
+            raise ValueError(
+                "solve: the lights are coplanar (the K×3 light matrix has rank < 3), so the "
+                "normal is not determined; use at least three non-coplanar light directions"
+            )
+    flat = images.reshape(k, -1).T  # (N, K)
+    valid_obs = jnp.isfinite(flat) & (flat >= 0)
+    pixel_valid = jnp.all(valid_obs, axis=1)
+    clean = jnp.where(valid_obs, flat, 0.0)
+    if shadow_threshold is None:
+        peak = jnp.max(clean) if clean.size else jnp.asarray(1.0, clean.dtype)
+        thr = 1e-3 * peak
+    else:
+        thr = jnp.asarray(shadow_threshold, clean.dtype)
+    lit = clean > thr
+    unsat = jnp.ones_like(lit) if saturation is None else clean < saturation
+    usable = lit & unsat & valid_obs
+    n_lit = jnp.sum(lit & valid_obs, axis=1)
+    n_used = jnp.sum(usable, axis=1)
+    if mask is None:
+        mask_flat = jnp.ones(flat.shape[0], bool)
+    else:
+        mask = jnp.asarray(mask, bool)
+        if mask.shape != shape:
+            raise ValueError(f"solve: mask shape {tuple(mask.shape)} != image shape {shape}")
+        mask_flat = mask.reshape(-1)
+    if imax is None:
+        imax_flat = None
+    else:
+        imax_arr = jnp.asarray(imax, clean.dtype)
+        if imax_arr.ndim and imax_arr.shape != shape:
+            raise ValueError(
+                f"solve: imax must be a scalar or have the pixel shape {shape}, got "
+                f"{tuple(imax_arr.shape)}"
+            )
+        if is_concrete(imax_arr):
+            iv = np.asarray(imax_arr)
+            if not np.all(np.isfinite(iv)) or np.any(iv <= 0):
+                raise ValueError("solve: a given imax must be finite and > 0 everywhere")
+        imax_flat = jnp.broadcast_to(imax_arr, shape).reshape(-1)
+    status = jnp.full(flat.shape[0], int(Status.CONVERGED), jnp.int32)
+    status = jnp.where(n_used < min_lights, int(Status.TOO_FEW_LIGHTS), status)
+    status = jnp.where((n_used < min_lights) & (n_lit >= min_lights), int(Status.SATURATED), status)
+    status = jnp.where(pixel_valid, status, int(Status.INVALID_INPUT))
+    status = jnp.where(mask_flat, status, int(Status.MASKED))
+    active = status == int(Status.CONVERGED)
+    sw = jnp.where(usable & active[:, None], 1.0, 0.0).astype(clean.dtype)
+    return images, lights, shape, clean, sw, imax_flat, status, active, n_used
+
+
+def solve(
+    images: Float[ArrayLike, "K *S"],
+    lights: Float[ArrayLike, "K 3"],
+    rmap: AbstractReflectanceMap,
+    *,
+    imax: Float[ArrayLike, "*S"] | float | None = None,
+    mask: Bool[ArrayLike, "*S"] | None = None,
+    backend: str = "fused",
+    max_steps: int | None = None,
+    multistart: bool = True,
+    shadow_threshold: float | None = None,
+    saturation: float | None = None,
+    min_lights: int = 3,
+    noise_std: float | None = None,
+    max_rotation: float = 0.2,
+    xtol: float | None = None,
+    ambiguity_angle_deg: float = 2.0,
+    ambiguity_rtol: float = 1e-3,
+    identifiability_tol: float = 1e-6,
+    chunk_size: int = 65536,
+    progress: Callable[[int, int], None] | None = None,
+    devices: list | str | None = None,
+) -> SolveResult:
+    r"""Solve the photometric stereo equations at every pixel (paper eq. 16 or 17).
+
+    **Arguments:**
+
+    - ``images``: ``(K, H, W)`` or ``(K, N)`` linear intensities, one image per light.
+    - ``lights``: ``(K, 3)`` unit light directions (K ≥ 3, not coplanar).
+    - ``rmap``: any [`AbstractReflectanceMap`][jaxps.reflectance.AbstractReflectanceMap].
+    - ``imax``: ``None`` → unnormalized eq. (16), $I_{\max}$ estimated per pixel; a scalar
+      or an ``(H, W)`` map → normalized eq. (17), only the normal is solved.
+    - ``mask``: boolean ``(H, W)``; pixels outside are ``MASKED`` and not solved.
+    - ``backend``: ``"fused"`` (default), ``"optimistix"`` or ``"jaxopt"``.
+    - ``max_steps``: LM iterations (fused: fixed count, default 12 in float32 / 20 in
+      float64; library backends: maximum, default 100).
+    - ``multistart``: run the restart safeguard and the ambiguity test (doubles the cost).
+    - ``shadow_threshold``: observations ≤ this are dropped as shadowed (default
+      ``1e-3 × max(images)``).
+    - ``saturation``: observations ≥ this are dropped as saturated (default: none).
+    - ``min_lights``: usable observations needed per pixel (≥ 3).
+    - ``noise_std``: known noise level for the uncertainty (default: from the residual).
+    - ``max_rotation``: LM step limit, radians of normal rotation per iteration.
+    - ``xtol``: convergence when a step rotates the normal by less than this (radians;
+      default 2e-6 in float32, 1e-10 in float64).
+    - ``ambiguity_angle_deg``, ``ambiguity_rtol``, ``identifiability_tol``: the ambiguity
+      test (see the module docs).
+    - ``chunk_size``: pixels per compiled call; all chunks reuse one compilation.
+    - ``progress``: optional ``progress(done, total)`` callback after each chunk.
+    - ``devices``: ``None`` (default device), ``"all"`` or a list of JAX devices: each
+      chunk's pixel axis is sharded over them (e.g. CPU devices made with
+      ``XLA_FLAGS=--xla_force_host_platform_device_count=2``; for several hosts initialise
+      ``jax.distributed`` first and pass ``"all"`` — each process must then call ``solve``
+      on the same global arrays).
+
+    **Returns:** a [`SolveResult`][jaxps.SolveResult] with maps of shape ``(H, W)``.
+
+    **Raises** ``ValueError`` for wrong shapes, K < 3, coplanar or non-unit lights, bad
+    ``imax`` or options. Bad *pixels* never raise: they get a status code.
+
+    Under ``jax.jit``/``jax.grad`` (traced inputs) all pixels are solved in one call and
+    gradients flow by the implicit function theorem.
+    """
+    if backend not in _BACKENDS:
+        raise ValueError(f"solve: backend must be one of {_BACKENDS}, got {backend!r}")
+    if min_lights < 3:
+        raise ValueError("solve: min_lights must be >= 3 (two normal angles and I_max)")
+    if not isinstance(rmap, AbstractReflectanceMap):
+        raise TypeError(
+            f"solve: rmap must be a jaxps reflectance map, got {type(rmap).__name__}; "
+            "e.g. jaxps.reflectance.tagare_eq12()"
+        )
+    images, lights, shape, clean, sw, imax_flat, status0, active, n_used = _prepare(
+        images, lights, imax, mask, shadow_threshold, saturation, min_lights
+    )
+    dtype = clean.dtype
+    f64 = dtype == jnp.float64
+    if max_steps is None:
+        max_steps = (20 if f64 else 12) if backend == "fused" else 100
+    opts = dict(
+        backend=backend,
+        max_steps=int(max_steps),
+        multistart=bool(multistart),
+        max_rotation=float(max_rotation),
+        xtol=float(xtol if xtol is not None else (1e-10 if f64 else 2e-6)),
+        noise_std=noise_std,
+        ambiguity_angle_deg=float(ambiguity_angle_deg),
+        ambiguity_rtol=float(ambiguity_rtol),
+        identifiability_tol=float(identifiability_tol),
+        restart_min_angle_deg=8.0,
+        library_max_steps=int(max_steps),
+        library_rtol=1e-8 if f64 else 1e-5,
+        library_atol=1e-10 if f64 else 1e-6,
+        library_tol=1e-12 if f64 else 1e-5,
+    )
+    traced = not all(
+        is_concrete(x) for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images, imax), eqx.is_array))
+    )
+    npx = clean.shape[0]
+    if traced or npx == 0:
+        out = _solve_core(rmap, lights, clean, sw, imax_flat, active, opts)
+        return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
+
+    # Concrete inputs: solve only the active pixels, in fixed-size chunks (one compilation).
+    idx = np.nonzero(np.asarray(active))[0]
+    n_act = idx.size
+    results = {}
+    if n_act:
+        n_dev = 1
+        sharding = None
+        if devices is not None:
+            devs = jax.devices() if devices == "all" else list(devices)
+            n_dev = len(devs)
+            if n_dev > 1:
+                mesh = jax.sharding.Mesh(np.asarray(devs), ("px",))
+                sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("px"))
+        csize = min(int(chunk_size), _round_up(n_act, 256))
+        csize = _round_up(csize, max(n_dev, 1))
+        n_chunks = math.ceil(n_act / csize)
+        pad = n_chunks * csize - n_act
+        idx_p = np.concatenate([idx, np.full(pad, idx[0] if n_act else 0)])
+        act_p = np.concatenate([np.ones(n_act, bool), np.zeros(pad, bool)])
+        clean_np = clean
+        pieces = []
+        for c in range(n_chunks):
+            sl = idx_p[c * csize:(c + 1) * csize]
+            args = [clean_np[sl], sw[sl], None if imax_flat is None else imax_flat[sl], jnp.asarray(act_p[c * csize:(c + 1) * csize])]
+            if sharding is not None:
+                args = [None if a is None else jax.device_put(a, sharding) for a in args]
+            pieces.append(_solve_core_jit(rmap, lights, args[0], args[1], args[2], args[3], opts))
+            if progress is not None:
+                progress(min((c + 1) * csize, n_act), n_act)
+        for key in pieces[0]:
+            results[key] = jnp.concatenate([p[key] for p in pieces], axis=0)[:n_act]
+    out = _scatter(results, idx, npx, dtype)
+    return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
+
+
+def _round_up(x, m):
+    return int(math.ceil(x / m) * m)
+
+
+def _scatter(results, idx, npx, dtype):
+    zeros = {
+        "normals": jnp.zeros((npx, 3), dtype),
+        "imax": jnp.zeros(npx, dtype),
+        "status": jnp.zeros(npx, jnp.int32),
+        "residual": jnp.zeros(npx, dtype),
+        "iterations": jnp.zeros(npx, jnp.int32),
+        "normal_std_deg": jnp.zeros(npx, dtype),
+        "imax_std": jnp.zeros(npx, dtype),
+        "identifiability": jnp.zeros(npx, dtype),
+        "restarted": jnp.zeros(npx, bool),
+    }
+    if not results:
+        return zeros
+    jidx = jnp.asarray(idx)
+    return {k: v.at[jidx].set(results[k].astype(v.dtype)) for k, v in zeros.items()}
+
+
+def _assemble(out, status0, active, n_used, shape, backend, normalized, imax_flat):
+    status = jnp.where(active, out["status"], status0).astype(jnp.int8)
+    imax_out = out["imax"]
+    ok = status == int(Status.CONVERGED)
+
+    def rs(x, extra=()):
+        return x.reshape(tuple(shape) + extra)
+
+    return SolveResult(
+        normals=rs(out["normals"], (3,)),
+        imax=rs(imax_out),
+        ok=rs(ok),
+        status=rs(status),
+        residual=rs(out["residual"]),
+        n_used=rs(jnp.where(active, n_used, n_used).astype(jnp.int32)),
+        iterations=rs(out["iterations"].astype(jnp.int32)),
+        normal_std_deg=rs(out["normal_std_deg"]),
+        imax_std=rs(out["imax_std"]),
+        identifiability=rs(out["identifiability"]),
+        restarted=rs(out["restarted"]),
+        backend=backend,
+        normalized=normalized,
+    )
