@@ -103,12 +103,12 @@ class SolveResult(eqx.Module):
 def _alt_starts(g, dtype):
     """Alternative starting gradients around a solution ``g (N, 2)``: ``(N, C, 2)``.
 
-    Same azimuth with the zenith moved by ±15°, ±30°, and five fixed directions.
+    Same azimuth with the zenith moved by ±10°, ±20°, ±30°, and five fixed directions.
     """
     n = jax.vmap(normal_of)(g)
     theta = jnp.arctan2(jnp.linalg.norm(n[:, :2], axis=1), n[:, 2])
     phi = jnp.arctan2(n[:, 1], n[:, 0])
-    offs = jnp.deg2rad(jnp.asarray([-30.0, -15.0, 15.0, 30.0], dtype))
+    offs = jnp.deg2rad(jnp.asarray([-30.0, -20.0, -10.0, 10.0, 20.0, 30.0], dtype))
     zen = jnp.clip(theta[:, None] + offs[None, :], 0.0, jnp.deg2rad(75.0))
     t = jnp.tan(zen)
     same_az = jnp.stack([-t * jnp.cos(phi)[:, None], -t * jnp.sin(phi)[:, None]], axis=-1)
@@ -208,20 +208,42 @@ def _solve_core(rmap, lights, images, sw, imax, active, opts):
         best = jnp.argmin(cc, axis=1)
         g_alt0 = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
         g2, s2, cost2, done2, iters2 = _run_backend(backend, rmap, lights, images, sw, imax, g_alt0, opts)
-        better = jnp.isfinite(cost2) & (cost2 < cost * (1.0 - 1e-4)) & (cost2 < cost - 1e-30)
         scale = jnp.sum(images * images * sw * sw, axis=1) / jnp.maximum(jnp.sum(sw * sw, axis=1), 1.0)
-        floor = 0.5 * jnp.sum(sw * sw, axis=1) * (opts["ambiguity_rtol"] ** 2) * scale
+        nobs = jnp.sum(sw * sw, axis=1)
+        # Costs closer than float resolution are ties: keep the first solution then.
+        eps_rel = 1e-10 if dtype == jnp.float64 else 1e-5
+        tie = 0.5 * nobs * eps_rel**2 * scale
+        better = jnp.isfinite(cost2) & (cost2 < cost * (1.0 - 1e-3) - tie)
+        floor = 0.5 * nobs * (opts["ambiguity_rtol"] ** 2) * scale
         c_best = jnp.minimum(cost, cost2)
         c_other = jnp.maximum(cost, cost2)
         both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
         apart = angular_error_deg(jax.vmap(normal_of)(g2), n_first) > opts["ambiguity_angle_deg"]
         ambiguous = both_fit & apart & done & done2
-        restarted = better
+        restarted = better & apart
         g = jnp.where(better[:, None], g2, g)
         s = jnp.where(better, s2, s)
         cost = jnp.where(better, cost2, cost)
         done = jnp.where(better, done2, done)
         iters = jnp.where(better, iters2, iters)
+
+    if opts["loss"] != "l2":
+        # Robust loss by iteratively reweighted least squares (IRLS): the weights of the
+        # M-estimator are recomputed from the residuals, then LM is rerun from the solution.
+        for _ in range(opts["irls_passes"]):
+            pred = jax.vmap(lambda gg: model(rmap, lights, gg))(g) * (s[:, None] if imax is None else imax[:, None])
+            e = pred - images
+            if opts["robust_scale"] is None:
+                scale_px = 0.05 * jnp.max(images * (sw > 0), axis=1, keepdims=True) + 1e-12
+            else:
+                scale_px = jnp.asarray(opts["robust_scale"], dtype)
+            u = jnp.abs(e) / scale_px
+            if opts["loss"] == "huber":
+                w = jnp.where(u <= 1.0, 1.0, 1.0 / jnp.maximum(u, 1.0))
+            else:  # cauchy
+                w = 1.0 / (1.0 + u * u)
+            sw = jnp.where(sw > 0, jnp.sqrt(w), 0.0).astype(dtype)
+            g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g, opts)
 
     # Differentiable re-attachment of the solution (implicit function theorem).
     x = g if imax is None else g
@@ -369,8 +391,11 @@ def solve(
     xtol: float | None = None,
     ambiguity_angle_deg: float = 2.0,
     ambiguity_rtol: float = 1e-3,
-    identifiability_tol: float = 1e-6,
+    identifiability_tol: float = 1e-3,
+    loss: str = "l2",
+    robust_scale: float | None = None,
     chunk_size: int = 65536,
+    refine_steps: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     devices: list | str | None = None,
 ) -> SolveResult:
@@ -398,7 +423,14 @@ def solve(
       default 2e-6 in float32, 1e-10 in float64).
     - ``ambiguity_angle_deg``, ``ambiguity_rtol``, ``identifiability_tol``: the ambiguity
       test (see the module docs).
+    - ``loss``: ``"l2"`` (default), or a robust ``"huber"`` / ``"cauchy"`` loss against
+      specular outliers, solved by three passes of iteratively reweighted LM with scale
+      ``robust_scale`` (intensity units; default 5 % of the pixel's brightest usable value).
+      Gradients then treat the final weights as fixed.
     - ``chunk_size``: pixels per compiled call; all chunks reuse one compilation.
+    - ``refine_steps``: pixels still ``MAX_STEPS`` after the first pass are gathered and
+      solved again from the start with this many iterations (default ``4 × max_steps``;
+      0 disables). Not done under JAX transformations.
     - ``progress``: optional ``progress(done, total)`` callback after each chunk.
     - ``devices``: ``None`` (default device), ``"all"`` or a list of JAX devices: each
       chunk's pixel axis is sharded over them (e.g. CPU devices made with
@@ -416,6 +448,8 @@ def solve(
     """
     if backend not in _BACKENDS:
         raise ValueError(f"solve: backend must be one of {_BACKENDS}, got {backend!r}")
+    if loss not in ("l2", "huber", "cauchy"):
+        raise ValueError(f"solve: loss must be 'l2', 'huber' or 'cauchy', got {loss!r}")
     if min_lights < 3:
         raise ValueError("solve: min_lights must be >= 3 (two normal angles and I_max)")
     if not isinstance(rmap, AbstractReflectanceMap):
@@ -430,6 +464,8 @@ def solve(
     f64 = dtype == jnp.float64
     if max_steps is None:
         max_steps = (20 if f64 else 12) if backend == "fused" else 100
+    if refine_steps is None:
+        refine_steps = 4 * int(max_steps)
     opts = dict(
         backend=backend,
         max_steps=int(max_steps),
@@ -440,6 +476,9 @@ def solve(
         ambiguity_angle_deg=float(ambiguity_angle_deg),
         ambiguity_rtol=float(ambiguity_rtol),
         identifiability_tol=float(identifiability_tol),
+        loss=loss,
+        robust_scale=None if robust_scale is None else float(robust_scale),
+        irls_passes=3,
         restart_min_angle_deg=8.0,
         library_max_steps=int(max_steps),
         library_rtol=1e-8 if f64 else 1e-5,
@@ -485,6 +524,26 @@ def solve(
                 progress(min((c + 1) * csize, n_act), n_act)
         for key in pieces[0]:
             results[key] = jnp.concatenate([p[key] for p in pieces], axis=0)[:n_act]
+        if refine_steps:
+            # Stragglers (not converged in the fixed budget) get a second, longer run on their
+            # own, so the whole image does not pay for the slowest pixels.
+            slow = np.nonzero(np.asarray(results["status"]) == int(Status.MAX_STEPS))[0]
+            if slow.size:
+                opts2 = dict(opts, max_steps=int(refine_steps), library_max_steps=int(refine_steps))
+                bsize = _round_up(min(csize, max(1024, _round_up(slow.size, 1024))), max(n_dev, 1))
+                fixed = []
+                for c in range(math.ceil(slow.size / bsize)):
+                    sel = slow[c * bsize:(c + 1) * bsize]
+                    padn = bsize - sel.size
+                    sl = idx[np.concatenate([sel, np.full(padn, sel[0])])]
+                    act = jnp.asarray(np.concatenate([np.ones(sel.size, bool), np.zeros(padn, bool)]))
+                    o = _solve_core_jit(rmap, lights, clean[sl], sw[sl], None if imax_flat is None else imax_flat[sl], act, opts2)
+                    fixed.append((sel, o))
+                for sel, o in fixed:
+                    improved = np.asarray(o["status"][: sel.size]) != int(Status.MAX_STEPS)
+                    take = jnp.asarray(sel[improved])
+                    for key in results:
+                        results[key] = results[key].at[take].set(o[key][: sel.size][improved])
     out = _scatter(results, idx, npx, dtype)
     return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
 
