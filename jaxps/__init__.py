@@ -11,7 +11,10 @@ from . import lights as lights
 from . import reflectance as reflectance
 from ._render import cast_shadows as cast_shadows
 from ._render import render as render
+from . import integrate as integrate
+from . import io as io
 from . import solver as solver
+from . import surfaces as surfaces
 from .solver import LambertianResult as LambertianResult
 from .solver import SolveResult as SolveResult
 from .solver import Status as Status

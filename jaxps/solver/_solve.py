@@ -133,7 +133,7 @@ def _reduced_cost(rmap, lights, g, images, sw, imax):
     return 0.5 * jnp.sum(e * e)
 
 
-def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts):
+def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter):
     if backend == "fused":
         st = fused_lm(
             rmap,
@@ -142,7 +142,7 @@ def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts):
             sw,
             imax,
             g0,
-            n_iter=opts["max_steps"],
+            n_iter=n_iter,
             max_rotation=opts["max_rotation"],
             xtol=opts["xtol"],
         )
@@ -183,12 +183,51 @@ def _lambertian_start(lights, images, sw):
     return jnp.stack([-nt[:, 0] / nz, -nt[:, 1] / nz], axis=1)
 
 
-def _solve_core(rmap, lights, images, sw, imax, active, opts):
-    """Solve ``N`` pixels. ``images, sw (N, K)``; ``imax (N,)`` or None; ``active (N,)``."""
+#: Number of times the core has been traced (compiled); lets tests check that chunks reuse
+#: one compilation.
+TRACE_COUNT = 0
+
+
+def _sym_inverse_det(m):
+    """Closed-form inverse and determinant of symmetric 2×2 or 3×3 matrices ``(N, d, d)``
+    (batched LAPACK is slow to compile and to run for such tiny systems). Singular
+    matrices give a zero inverse."""
+    d = m.shape[-1]
+    tiny = jnp.finfo(m.dtype).tiny
+    if d == 2:
+        a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+        det = a * c - b * b
+        good = det > tiny
+        inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
+        inv = jnp.stack([jnp.stack([c, -b], -1), jnp.stack([-b, a], -1)], -2) * inv_det[:, None, None]
+        return inv, det
+    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    e, f, i = m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+    c00 = e * i - f * f
+    c01 = c * f - b * i
+    c02 = b * f - c * e
+    c11 = a * i - c * c
+    c12 = b * c - a * f
+    c22 = a * e - b * b
+    det = a * c00 + b * c01 + c * c02
+    good = det > tiny
+    inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
+    inv = jnp.stack(
+        [jnp.stack([c00, c01, c02], -1), jnp.stack([c01, c11, c12], -1), jnp.stack([c02, c12, c22], -1)],
+        -2,
+    ) * inv_det[:, None, None]
+    return inv, det
+
+
+def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
+    """Solve ``N`` pixels. ``images, sw (N, K)``; ``imax (N,)`` or None; ``active (N,)``;
+    ``n_iter`` the (traced) iteration count of the fused backend."""
+    global TRACE_COUNT
+    TRACE_COUNT += 1
     dtype = images.dtype
     backend = opts["backend"]
     g0 = _lambertian_start(lights, images, sw)
-    g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g0, opts)
+    g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter)
     restarted = jnp.zeros(g.shape[0], bool)
     ambiguous = jnp.zeros(g.shape[0], bool)
     if opts["multistart"]:
@@ -207,7 +246,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, opts):
         cc = jnp.where(far & jnp.isfinite(cc), cc, jnp.inf)
         best = jnp.argmin(cc, axis=1)
         g_alt0 = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
-        g2, s2, cost2, done2, iters2 = _run_backend(backend, rmap, lights, images, sw, imax, g_alt0, opts)
+        g2, s2, cost2, done2, iters2 = _run_backend(backend, rmap, lights, images, sw, imax, g_alt0, opts, n_iter)
         scale = jnp.sum(images * images * sw * sw, axis=1) / jnp.maximum(jnp.sum(sw * sw, axis=1), 1.0)
         nobs = jnp.sum(sw * sw, axis=1)
         # Costs closer than float resolution are ties: keep the first solution then.
@@ -243,7 +282,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, opts):
             else:  # cauchy
                 w = 1.0 / (1.0 + u * u)
             sw = jnp.where(sw > 0, jnp.sqrt(w), 0.0).astype(dtype)
-            g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g, opts)
+            g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g, opts, n_iter)
 
     # Differentiable re-attachment of the solution (implicit function theorem).
     x = g if imax is None else g
@@ -266,16 +305,15 @@ def _solve_core(rmap, lights, images, sw, imax, active, opts):
         jfull = s_ng[:, None, None] * dw
         n_par = 2
     gram = jnp.einsum("nki,nkj->nij", jfull, jfull)
+    inv_gram, det_gram = _sym_inverse_det(gram)
     diag = jnp.diagonal(gram, axis1=1, axis2=2)
-    dsq = jnp.sqrt(jnp.maximum(diag, 1e-300 if dtype == jnp.float64 else 1e-30))
-    gram_n = gram / (dsq[:, :, None] * dsq[:, None, :])
-    ident = jnp.clip(jnp.linalg.det(gram_n), 0.0, 1.0)
+    prod_diag = jnp.prod(jnp.maximum(diag, jnp.finfo(dtype).tiny), axis=1)
+    ident = jnp.clip(det_gram / prod_diag, 0.0, 1.0)
     dof = jnp.maximum(n_used - n_par, 1)
     sigma2 = 2.0 * jax.lax.stop_gradient(cost) / dof
     if opts["noise_std"] is not None:
         sigma2 = jnp.full_like(sigma2, opts["noise_std"] ** 2)
-    eye = jnp.eye(n_par, dtype=dtype)
-    cov = jnp.linalg.inv(gram + 1e-12 * jnp.trace(gram, axis1=1, axis2=2)[:, None, None] * eye) * sigma2[:, None, None]
+    cov = inv_gram * sigma2[:, None, None]
     jn = jax.vmap(jax.jacfwd(normal_of))(jax.lax.stop_gradient(g))  # (N, 3, 2)
     cov_n = jnp.einsum("nia,nab,njb->nij", jn, cov[:, :2, :2], jn)
     normal_std = jnp.degrees(jnp.sqrt(jnp.maximum(jnp.trace(cov_n, axis1=1, axis2=2), 0.0)))
@@ -308,6 +346,33 @@ _solve_core_jit = eqx.filter_jit(_solve_core)
 # ----------------------------------------------------------------------------- input handling
 
 
+@eqx.filter_jit
+def _observations(images_kn, mask_flat, shadow_threshold, saturation, min_lights):
+    """Usable-observation weights and the pre-solve status of every pixel (jitted)."""
+    flat = images_kn.T  # (N, K)
+    valid_obs = jnp.isfinite(flat) & (flat >= 0)
+    pixel_valid = jnp.all(valid_obs, axis=1)
+    clean = jnp.where(valid_obs, flat, 0.0)
+    if shadow_threshold is None:
+        peak = jnp.max(clean) if clean.size else jnp.asarray(1.0, clean.dtype)
+        thr = 1e-3 * peak
+    else:
+        thr = jnp.asarray(shadow_threshold, clean.dtype)
+    lit = clean > thr
+    unsat = jnp.ones_like(lit) if saturation is None else clean < saturation
+    usable = lit & unsat & valid_obs
+    n_lit = jnp.sum(lit & valid_obs, axis=1)
+    n_used = jnp.sum(usable, axis=1)
+    status = jnp.full(flat.shape[0], int(Status.CONVERGED), jnp.int32)
+    status = jnp.where(n_used < min_lights, int(Status.TOO_FEW_LIGHTS), status)
+    status = jnp.where((n_used < min_lights) & (n_lit >= min_lights), int(Status.SATURATED), status)
+    status = jnp.where(pixel_valid, status, int(Status.INVALID_INPUT))
+    status = jnp.where(mask_flat, status, int(Status.MASKED))
+    active = status == int(Status.CONVERGED)
+    sw = jnp.where(usable & active[:, None], 1.0, 0.0).astype(clean.dtype)
+    return clean, sw, status, active, n_used
+
+
 def _prepare(images, lights, imax, mask, shadow_threshold, saturation, min_lights):
     images = jnp.asarray(images)
     if not jnp.issubdtype(images.dtype, jnp.floating):
@@ -328,22 +393,8 @@ def _prepare(images, lights, imax, mask, shadow_threshold, saturation, min_light
                 "solve: the lights are coplanar (the K×3 light matrix has rank < 3), so the "
                 "normal is not determined; use at least three non-coplanar light directions"
             )
-    flat = images.reshape(k, -1).T  # (N, K)
-    valid_obs = jnp.isfinite(flat) & (flat >= 0)
-    pixel_valid = jnp.all(valid_obs, axis=1)
-    clean = jnp.where(valid_obs, flat, 0.0)
-    if shadow_threshold is None:
-        peak = jnp.max(clean) if clean.size else jnp.asarray(1.0, clean.dtype)
-        thr = 1e-3 * peak
-    else:
-        thr = jnp.asarray(shadow_threshold, clean.dtype)
-    lit = clean > thr
-    unsat = jnp.ones_like(lit) if saturation is None else clean < saturation
-    usable = lit & unsat & valid_obs
-    n_lit = jnp.sum(lit & valid_obs, axis=1)
-    n_used = jnp.sum(usable, axis=1)
     if mask is None:
-        mask_flat = jnp.ones(flat.shape[0], bool)
+        mask_flat = jnp.ones(int(np.prod(shape)), bool)
     else:
         mask = jnp.asarray(mask, bool)
         if mask.shape != shape:
@@ -352,7 +403,7 @@ def _prepare(images, lights, imax, mask, shadow_threshold, saturation, min_light
     if imax is None:
         imax_flat = None
     else:
-        imax_arr = jnp.asarray(imax, clean.dtype)
+        imax_arr = jnp.asarray(imax, images.dtype)
         if imax_arr.ndim and imax_arr.shape != shape:
             raise ValueError(
                 f"solve: imax must be a scalar or have the pixel shape {shape}, got "
@@ -363,13 +414,11 @@ def _prepare(images, lights, imax, mask, shadow_threshold, saturation, min_light
             if not np.all(np.isfinite(iv)) or np.any(iv <= 0):
                 raise ValueError("solve: a given imax must be finite and > 0 everywhere")
         imax_flat = jnp.broadcast_to(imax_arr, shape).reshape(-1)
-    status = jnp.full(flat.shape[0], int(Status.CONVERGED), jnp.int32)
-    status = jnp.where(n_used < min_lights, int(Status.TOO_FEW_LIGHTS), status)
-    status = jnp.where((n_used < min_lights) & (n_lit >= min_lights), int(Status.SATURATED), status)
-    status = jnp.where(pixel_valid, status, int(Status.INVALID_INPUT))
-    status = jnp.where(mask_flat, status, int(Status.MASKED))
-    active = status == int(Status.CONVERGED)
-    sw = jnp.where(usable & active[:, None], 1.0, 0.0).astype(clean.dtype)
+    thr = None if shadow_threshold is None else float(shadow_threshold)
+    sat = None if saturation is None else float(saturation)
+    clean, sw, status, active, n_used = _observations(
+        images.reshape(k, -1), mask_flat, thr, sat, int(min_lights)
+    )
     return images, lights, shape, clean, sw, imax_flat, status, active, n_used
 
 
@@ -490,7 +539,7 @@ def solve(
     )
     npx = clean.shape[0]
     if traced or npx == 0:
-        out = _solve_core(rmap, lights, clean, sw, imax_flat, active, opts)
+        out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, jnp.int32(opts['max_steps']), dict(opts, max_steps=None))
         return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
 
     # Concrete inputs: solve only the active pixels, in fixed-size chunks (one compilation).
@@ -513,13 +562,16 @@ def solve(
         idx_p = np.concatenate([idx, np.full(pad, idx[0] if n_act else 0)])
         act_p = np.concatenate([np.ones(n_act, bool), np.zeros(pad, bool)])
         clean_np = clean
+        n_steps = jnp.int32(opts["max_steps"])
+        # The fused backend's iteration count is traced: drop it from the static options.
+        opts_c = dict(opts, max_steps=None) if backend == "fused" else opts
         pieces = []
         for c in range(n_chunks):
             sl = idx_p[c * csize:(c + 1) * csize]
             args = [clean_np[sl], sw[sl], None if imax_flat is None else imax_flat[sl], jnp.asarray(act_p[c * csize:(c + 1) * csize])]
             if sharding is not None:
                 args = [None if a is None else jax.device_put(a, sharding) for a in args]
-            pieces.append(_solve_core_jit(rmap, lights, args[0], args[1], args[2], args[3], opts))
+            pieces.append(_solve_core_jit(rmap, lights, args[0], args[1], args[2], args[3], n_steps, opts_c))
             if progress is not None:
                 progress(min((c + 1) * csize, n_act), n_act)
         for key in pieces[0]:
@@ -529,22 +581,26 @@ def solve(
             # own, so the whole image does not pay for the slowest pixels.
             slow = np.nonzero(np.asarray(results["status"]) == int(Status.MAX_STEPS))[0]
             if slow.size:
-                opts2 = dict(opts, max_steps=int(refine_steps), library_max_steps=int(refine_steps))
-                bsize = _round_up(min(csize, max(1024, _round_up(slow.size, 1024))), max(n_dev, 1))
+                # Same compiled function (the iteration count is a traced argument) when the
+                # straggler batch fits the chunk size used above; large images use 8192-pixel
+                # batches (one extra compilation, amortised).
+                bsize = csize if csize <= 8192 else _round_up(8192, max(n_dev, 1))
+                n_refine = jnp.int32(refine_steps) if backend == "fused" else n_steps
+                opts2 = opts_c if backend == "fused" else dict(opts_c, library_max_steps=int(refine_steps))
                 fixed = []
                 for c in range(math.ceil(slow.size / bsize)):
                     sel = slow[c * bsize:(c + 1) * bsize]
                     padn = bsize - sel.size
                     sl = idx[np.concatenate([sel, np.full(padn, sel[0])])]
                     act = jnp.asarray(np.concatenate([np.ones(sel.size, bool), np.zeros(padn, bool)]))
-                    o = _solve_core_jit(rmap, lights, clean[sl], sw[sl], None if imax_flat is None else imax_flat[sl], act, opts2)
+                    o = _solve_core_jit(rmap, lights, clean[sl], sw[sl], None if imax_flat is None else imax_flat[sl], act, n_refine, opts2)
                     fixed.append((sel, o))
                 for sel, o in fixed:
                     improved = np.asarray(o["status"][: sel.size]) != int(Status.MAX_STEPS)
                     take = jnp.asarray(sel[improved])
                     for key in results:
                         results[key] = results[key].at[take].set(o[key][: sel.size][improved])
-    out = _scatter(results, idx, npx, dtype)
+    out = _scatter(results, jnp.asarray(idx), npx, dtype)
     return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
 
 
@@ -552,6 +608,7 @@ def _round_up(x, m):
     return int(math.ceil(x / m) * m)
 
 
+@eqx.filter_jit
 def _scatter(results, idx, npx, dtype):
     zeros = {
         "normals": jnp.zeros((npx, 3), dtype),
@@ -566,10 +623,10 @@ def _scatter(results, idx, npx, dtype):
     }
     if not results:
         return zeros
-    jidx = jnp.asarray(idx)
-    return {k: v.at[jidx].set(results[k].astype(v.dtype)) for k, v in zeros.items()}
+    return {k: v.at[idx].set(results[k].astype(v.dtype)) for k, v in zeros.items()}
 
 
+@eqx.filter_jit
 def _assemble(out, status0, active, n_used, shape, backend, normalized, imax_flat):
     status = jnp.where(active, out["status"], status0).astype(jnp.int8)
     imax_out = out["imax"]

@@ -1,0 +1,374 @@
+"""The per-pixel solver: round trips, the paper's sphere experiment, flags, gradients, scale."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxps
+from jaxps import reflectance as rf
+from jaxps.geometry import angular_error_deg, unit_from_angles
+from jaxps.solver import _solve as solve_module
+
+N_PIX = 2000
+
+
+def random_normals(n, max_zenith_deg=60.0, seed=0):
+    key = jax.random.key(seed)
+    k1, k2, k3 = jax.random.split(key, 3)
+    cos_max = np.cos(np.deg2rad(max_zenith_deg))
+    zen = jnp.arccos(1.0 - jax.random.uniform(k1, (n,)) * (1.0 - cos_max))
+    azi = jax.random.uniform(k2, (n,)) * 2.0 * jnp.pi
+    imax = jax.random.uniform(k3, (n,), minval=0.5, maxval=2.0)
+    return unit_from_angles(zen, azi), imax
+
+
+GENERAL_MAP = rf.MLobedMap(
+    (
+        rf.PhongLobe(0.6, 10.0),
+        rf.TrowbridgeReitzLobe(0.4, 0.5, rf.ScaledZenithDirection(0.75)),
+        rf.NormalLobe(0.5),
+    ),
+    0.05,
+)
+
+MAPS = {
+    "tagare-eq12": rf.tagare_eq12(),
+    "lambertian": rf.Lambertian(),
+    "phong": rf.phong_three_lobed(),
+    "trowbridge-reitz": rf.trowbridge_reitz_three_lobed(),
+    "general-m-lobed": GENERAL_MAP,
+}
+
+
+@pytest.fixture(scope="module")
+def rig8():
+    return jaxps.lights.ring(8, 40.0)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return random_normals(N_PIX)
+
+
+@pytest.mark.parametrize("name", list(MAPS))
+def test_round_trip_unnormalized_float32(name, rig8, scene):
+    """Noise-free eq. (16): median < 0.01° and ≥ 99.9 % of pixels < 0.1° (issue numbers)."""
+    normals, imax = scene
+    rmap = MAPS[name]
+    images = jaxps.render(normals, rig8, rmap, imax=imax)
+    res = jaxps.solve(images, rig8, rmap)
+    assert res.normals.dtype == jnp.float32
+    err = np.asarray(angular_error_deg(res.normals, normals))
+    assert np.median(err) < 0.01
+    assert np.mean(err < 0.1) >= 0.999
+    rel = np.abs(np.asarray(res.imax) / np.asarray(imax) - 1.0)
+    assert np.median(rel) < 1e-4
+    assert np.mean(np.asarray(res.ok)) > 0.99
+    assert np.all(np.isfinite(np.asarray(res.normals)))
+
+
+def test_round_trip_normalized_and_float64(rig8, scene):
+    normals, imax = scene
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(normals, rig8, rmap, imax=imax)
+    res = jaxps.solve(images, rig8, rmap, imax=imax)
+    err = np.asarray(angular_error_deg(res.normals, normals))
+    assert np.median(err) < 0.01 and np.mean(err < 0.1) >= 0.999
+    np.testing.assert_allclose(np.asarray(res.imax), np.asarray(imax), rtol=1e-6)
+    with jax.enable_x64(True):
+        n64 = jnp.asarray(normals[:256], jnp.float64)
+        n64 = n64 / jnp.linalg.norm(n64, axis=-1, keepdims=True)
+        l64 = jnp.asarray(rig8, jnp.float64)
+        im64 = jaxps.render(n64, l64, rmap, imax=jnp.asarray(imax[:256], jnp.float64))
+        r64 = jaxps.solve(im64, l64, rmap, multistart=False)
+        assert r64.normals.dtype == jnp.float64
+        e64 = np.asarray(angular_error_deg(r64.normals, n64))
+        assert np.max(e64[np.asarray(r64.ok)]) < 1e-6
+        assert np.mean(np.asarray(r64.ok)) > 0.99
+
+
+def test_image_layout_and_mask(rig8):
+    sph = jaxps.surfaces.sphere(24)
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(sph.normals, rig8, rmap, imax=1.3, mask=sph.mask)
+    res = jaxps.solve(images, rig8, rmap, mask=sph.mask)
+    assert res.normals.shape == (24, 24, 3) and res.status.shape == (24, 24)
+    mask = np.asarray(sph.mask)
+    status = np.asarray(res.status)
+    assert np.all(status[~mask] == jaxps.Status.MASKED)
+    assert np.all(np.asarray(res.normals)[~mask] == 0)
+    ok = np.asarray(res.ok)
+    err = np.asarray(angular_error_deg(res.normals, sph.normals))
+    assert np.median(err[ok]) < 0.01
+    # Only grazing rim pixels (too few lit lights) may be unsolved inside the mask.
+    nz = np.asarray(sph.normals)[..., 2]
+    assert np.all(ok[mask & (nz > 0.5)])
+
+
+def test_paper_sphere_experiment():
+    """SPEC §6 on synthetic data: the 25° three-light rig with the eq. (12) sphere."""
+    sph = jaxps.surfaces.sphere(48)
+    lights = jaxps.lights.from_angles(25.0, [0.0, 120.0, -120.0])
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(sph.normals, lights, rmap, imax=1.0, mask=sph.mask)
+    mask = np.asarray(sph.mask)
+
+    def rms(res):
+        solved = mask & (np.asarray(res.status) != jaxps.Status.TOO_FEW_LIGHTS)
+        err = np.asarray(angular_error_deg(res.normals, sph.normals))[solved]
+        return float(np.sqrt(np.mean(err**2)))
+
+    lam = jaxps.solve(images, lights, rf.Lambertian(), imax=1.0, mask=sph.mask)
+    eq12 = jaxps.solve(images, lights, rmap, imax=1.0, mask=sph.mask)
+    rms_lam, rms_eq12 = rms(lam), rms(eq12)
+    # Paper (real data): 19.46° vs 1.82°. Synthetic, noise-free: ~21° vs ~1e-5°.
+    assert rms_lam > 10.0
+    assert rms_eq12 < 1e-3
+    assert rms_lam > 1000 * rms_eq12
+
+    # Unknown I_max: Theorem 6.1 says this rig is ambiguous; the solver must flag it.
+    un = jaxps.solve(images, lights, rmap, mask=sph.mask)
+    status = np.asarray(un.status)
+    amb = status == jaxps.Status.AMBIGUOUS
+    assert amb.sum() > 0.1 * mask.sum()
+    err = np.asarray(angular_error_deg(un.normals, sph.normals))
+    # Pixels reported trustworthy are (almost all) right; the wrong ones are flagged.
+    ok = np.asarray(un.ok)
+    assert np.mean(err[ok] < 0.1) > 0.995
+    assert np.sqrt(np.mean(err[amb] ** 2)) > 1.0
+
+
+def test_paper_witness_is_flagged_ambiguous():
+    """The paper's witness pair (zenith 50° and 20.84°, azimuth 0) gives proportional
+    intensity vectors: with unknown I_max both pixels must be flagged AMBIGUOUS."""
+    lights = jaxps.lights.from_angles(25.0, [0.0, 120.0, -120.0])
+    rmap = rf.tagare_eq12()
+    normals = unit_from_angles(jnp.deg2rad(jnp.array([50.0, 20.84])), jnp.zeros(2))
+    images = jaxps.render(normals, lights, rmap, imax=jnp.array([2.67487, 1.0]))
+    np.testing.assert_allclose(images[:, 0], images[:, 1], rtol=2e-4)
+    res = jaxps.solve(images, lights, rmap)
+    assert np.all(np.asarray(res.status) == jaxps.Status.AMBIGUOUS)
+    # With I_max known (normalized eq. 17) the same data are unique.
+    res_n = jaxps.solve(images, lights, rmap, imax=jnp.array([2.67487, 1.0]))
+    assert np.all(np.asarray(res_n.ok))
+    assert np.max(np.asarray(angular_error_deg(res_n.normals, normals))) < 0.05
+
+
+def test_eight_light_rig_not_ambiguous(rig8, scene):
+    normals, imax = scene
+    rmap = rf.tagare_eq12()
+    res = jaxps.solve(jaxps.render(normals, rig8, rmap, imax=imax), rig8, rmap)
+    assert np.sum(np.asarray(res.status) == jaxps.Status.AMBIGUOUS) <= 0.005 * N_PIX
+
+
+def test_bad_pixels_are_flagged_never_nan(rig8):
+    rmap = rf.tagare_eq12()
+    normals = unit_from_angles(jnp.deg2rad(jnp.full(6, 30.0)), jnp.linspace(0, 3, 6))
+    images = np.array(jaxps.render(normals, rig8, rmap, imax=1.0))
+    images[0, 0] = np.nan  # non-finite
+    images[1, 1] = -0.2  # negative
+    images[:, 2] = 0.0  # all in shadow
+    images[:6, 3] = 5.0  # saturated in 6 of 8 lights
+    images[:, 4] = 0.0
+    images[:2, 4] = 0.5  # only two lit lights
+    res = jaxps.solve(images, rig8, rmap, saturation=4.0)
+    st = np.asarray(res.status)
+    assert st[0] == jaxps.Status.INVALID_INPUT
+    assert st[1] == jaxps.Status.INVALID_INPUT
+    assert st[2] == jaxps.Status.TOO_FEW_LIGHTS
+    assert st[3] == jaxps.Status.SATURATED
+    assert st[4] == jaxps.Status.TOO_FEW_LIGHTS
+    assert st[5] == jaxps.Status.CONVERGED
+    assert np.all(np.isfinite(np.asarray(res.normals)))
+    assert np.all(np.asarray(res.normals)[:5] == 0)
+    assert not np.any(np.asarray(res.ok)[:5])
+    assert np.asarray(res.n_used)[4] == 2
+    for code in st:
+        assert jaxps.Status(int(code)).message
+
+
+def test_bad_calls_raise_clear_errors(rig8):
+    rmap = rf.tagare_eq12()
+    images = jnp.ones((8, 4, 4))
+    with pytest.raises(ValueError, match="at least 3"):
+        jaxps.solve(images[:2], rig8[:2], rmap)
+    flat = jnp.array([[0.6, 0.0, 0.8], [-0.6, 0.0, 0.8], [0.3, 0.0, np.sqrt(1 - 0.09)]])
+    with pytest.raises(ValueError, match="coplanar"):
+        jaxps.solve(jnp.ones((3, 5)), flat, rmap)
+    with pytest.raises(ValueError, match="shape"):
+        jaxps.solve(jnp.ones((7, 4, 4)), rig8, rmap)
+    with pytest.raises(ValueError, match="mask shape"):
+        jaxps.solve(images, rig8, rmap, mask=jnp.ones((3, 3), bool))
+    with pytest.raises(ValueError, match="imax"):
+        jaxps.solve(images, rig8, rmap, imax=-1.0)
+    with pytest.raises(ValueError, match="backend"):
+        jaxps.solve(images, rig8, rmap, backend="scipy")
+    with pytest.raises(TypeError, match="reflectance map"):
+        jaxps.solve(images, rig8, lambda l, n: 1.0)
+    with pytest.raises(ValueError, match="unit"):
+        jaxps.solve(images, rig8 * 2.0, rmap)
+
+
+@pytest.mark.parametrize("backend", ["optimistix", "jaxopt"])
+def test_library_backends_agree(backend, rig8):
+    normals, imax = random_normals(64, seed=3)
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(normals, rig8, rmap, imax=imax)
+    res = jaxps.solve(images, rig8, rmap, backend=backend, multistart=False)
+    err = np.asarray(angular_error_deg(res.normals, normals))
+    assert res.backend == backend
+    assert np.median(err) < 0.01
+    assert np.mean(err < 0.1) > 0.95
+
+
+def test_chunks_reuse_one_compilation(rig8):
+    normals, imax = random_normals(700, seed=4)
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(normals, rig8, rmap, imax=imax)
+    calls = []
+    jaxps.solve(images[:, :300], rig8, rmap, chunk_size=256, multistart=False)
+    before = solve_module.TRACE_COUNT
+    res = jaxps.solve(
+        images, rig8, rmap, chunk_size=256, multistart=False, progress=lambda d, t: calls.append((d, t))
+    )
+    assert solve_module.TRACE_COUNT == before  # 3 chunks, no new compilation
+    assert calls == [(256, 700), (512, 700), (700, 700)]
+    ref = jaxps.solve(images, rig8, rmap, chunk_size=1024, multistart=False)
+    np.testing.assert_allclose(np.asarray(res.normals), np.asarray(ref.normals), atol=1e-5)
+
+
+def test_gradients_match_finite_differences_float64(x64):
+    """Implicit-function-theorem gradients w.r.t. map parameters, images and lights."""
+    lights = jaxps.lights.ring(6, 35.0)
+    normals, imax = random_normals(12, seed=5)
+    normals = jnp.asarray(normals, jnp.float64)
+    imax = jnp.asarray(imax, jnp.float64)
+    base = rf.tagare_eq12()
+    images = jaxps.render(normals, lights, base, imax=imax)
+    w = jnp.linspace(0.5, 1.5, 12)
+
+    def loss(c, rho_norm, images, t):
+        # t perturbs light 1 along x (renormalised): the light-direction gradient.
+        l2 = lights.at[1, 0].add(t)
+        l2 = l2 / jnp.linalg.norm(l2, axis=1, keepdims=True)
+        rmap = rf.tagare_eq12(c=c, rho_norm=rho_norm)
+        res = jaxps.solve(images, l2, rmap, multistart=False)
+        return jnp.sum(w * res.normals[:, 0]) + jnp.sum(w * res.normals[:, 1] ** 2) + jnp.sum(res.imax)
+
+    args = (jnp.float64(2.3), jnp.float64(0.45), images, jnp.float64(0.0))
+    grads = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
+    h = 1e-6
+    for i, name in [(0, "c"), (1, "rho_norm"), (3, "light")]:
+        up = list(args)
+        dn = list(args)
+        up[i] = args[i] + h
+        dn[i] = args[i] - h
+        fd = (loss(*up) - loss(*dn)) / (2 * h)
+        np.testing.assert_allclose(grads[i], fd, rtol=1e-5, err_msg=name)
+    e = jnp.zeros_like(images).at[2, 3].set(h)
+    fd = (loss(args[0], args[1], images + e, args[3]) - loss(args[0], args[1], images - e, args[3])) / (2 * h)
+    np.testing.assert_allclose(grads[2][2, 3], fd, rtol=1e-5)
+
+
+def test_gradient_normalized_wrt_imax_float64(x64):
+    lights = jaxps.lights.ring(5, 45.0)
+    normals, _ = random_normals(5, seed=6)
+    normals = jnp.asarray(normals, jnp.float64)
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(normals, lights, rmap, imax=1.0)  # solved with a wrong imax below
+
+    def f(m):
+        return jnp.sum(jaxps.solve(images, lights, rmap, imax=m, multistart=False).normals[:, 2])
+
+    g = jax.grad(f)(jnp.float64(1.2))
+    fd = (f(1.2 + 1e-6) - f(1.2 - 1e-6)) / 2e-6
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
+
+
+def test_uncertainty_matches_monte_carlo(rig8):
+    """The Gauss–Newton angular std is the spread of the normal under the given noise."""
+    sigma = 0.005
+    n_true = unit_from_angles(jnp.full(1500, np.deg2rad(35.0)), jnp.full(1500, 0.7))
+    rmap = rf.tagare_eq12()
+    clean = jaxps.render(n_true, rig8, rmap, imax=1.0)
+    noisy = clean + sigma * jax.random.normal(jax.random.key(7), clean.shape)
+    res = jaxps.solve(noisy, rig8, rmap, noise_std=sigma, multistart=False)
+    err = np.asarray(angular_error_deg(res.normals, n_true))
+    empirical = np.sqrt(np.mean(err**2))
+    predicted = float(np.median(np.asarray(res.normal_std_deg)))
+    assert 0.8 < predicted / empirical < 1.25
+    # Estimated from the residual instead of the given noise level: same order.
+    res2 = jaxps.solve(noisy, rig8, rmap, multistart=False)
+    assert 0.5 < float(np.median(np.asarray(res2.normal_std_deg))) / empirical < 2.0
+
+
+def test_robust_loss_resists_specular_outliers(rig8):
+    normals, imax = random_normals(400, max_zenith_deg=50.0, seed=8)
+    rmap = rf.Lambertian()
+    images = np.array(jaxps.render(normals, rig8, rmap, imax=imax))
+    images[np.arange(400) % 8, np.arange(400)] += 0.8  # one highlight per pixel
+    l2 = jaxps.solve(images, rig8, rmap, multistart=False)
+    rob = jaxps.solve(images, rig8, rmap, multistart=False, loss="cauchy", robust_scale=0.02)
+    e_l2 = np.median(np.asarray(angular_error_deg(l2.normals, normals)))
+    e_rob = np.median(np.asarray(angular_error_deg(rob.normals, normals)))
+    assert e_rob < 0.2 * e_l2
+    assert e_rob < 1.0
+
+
+def test_lambertian_ls_exact_and_shadow_weighting(rig8):
+    normals, imax = random_normals(300, max_zenith_deg=70.0, seed=9)
+    images = jaxps.render(normals, rig8, rf.Lambertian(), imax=imax)
+    plain = jaxps.lambertian_ls(images, rig8)
+    err_plain = np.asarray(angular_error_deg(plain.normals, normals))
+    lit_all = np.all(np.asarray(images) > 0, axis=0)
+    assert np.max(err_plain[lit_all]) < 1e-3
+    np.testing.assert_allclose(np.asarray(plain.albedo)[lit_all], np.asarray(imax)[lit_all], rtol=1e-5)
+    # With shadows the plain pseudo-inverse is biased; dropping or down-weighting helps.
+    dropped = jaxps.lambertian_ls(images, rig8, shadow_threshold=1e-6)
+    weighted = jaxps.lambertian_ls(images, rig8, weighting="intensity")
+    shadowed = ~lit_all
+    assert shadowed.sum() > 10
+    e_drop = np.asarray(angular_error_deg(dropped.normals, normals))[shadowed]
+    e_w = np.asarray(angular_error_deg(weighted.normals, normals))[shadowed]
+    assert np.max(e_drop) < 1e-3
+    assert np.median(e_w) < np.median(err_plain[shadowed])
+
+
+def test_sharding_over_two_host_devices():
+    code = textwrap.dedent(
+        """
+        import jax, numpy as np, jaxps
+        from jaxps import reflectance as rf
+        assert len(jax.devices()) == 2, jax.devices()
+        lights = jaxps.lights.ring(8, 40.0)
+        n = jaxps.geometry.unit_from_angles(np.deg2rad(np.linspace(0, 55, 600)), np.linspace(0, 6, 600))
+        im = jaxps.render(n, lights, rf.tagare_eq12(), imax=1.0)
+        a = jaxps.solve(im, lights, rf.tagare_eq12(), devices="all", chunk_size=512, multistart=False)
+        b = jaxps.solve(im, lights, rf.tagare_eq12(), chunk_size=512, multistart=False)
+        assert np.allclose(np.asarray(a.normals), np.asarray(b.normals), atol=1e-5)
+        print("sharded-ok")
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "sharded-ok" in out.stdout
+
+
+def test_solve_under_jit_and_vmap_free_grad(rig8):
+    """``solve`` works on traced inputs (one call, all pixels) and stays finite."""
+    normals, imax = random_normals(32, seed=10)
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(normals, rig8, rmap, imax=imax)
+    f = eqx.filter_jit(lambda im, m: jaxps.solve(im, rig8, m, multistart=False).normals)
+    out = f(images, rmap)
+    assert np.max(np.asarray(angular_error_deg(out, normals))) < 0.05
