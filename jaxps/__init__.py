@@ -15,6 +15,7 @@ from . import integrate as integrate
 from . import io as io
 from . import solver as solver
 from . import surfaces as surfaces
+from . import uniqueness as uniqueness
 from .solver import LambertianResult as LambertianResult
 from .solver import SolveResult as SolveResult
 from .solver import Status as Status
