@@ -165,9 +165,12 @@ def render(
         raise ValueError("render: noise_std > 0 needs a PRNG key (key=jax.random.key(0))")
 
     safe_normals = normals if mask is None else jnp.where(mask[..., None], normals, 0.0)
-    images = rmap.image(lights, safe_normals) * imax
+    # Cast: a map whose parameters have another dtype must not change the output dtype.
+    # imax and mask get an explicit leading light axis (no implicit rank promotion).
+    images = rmap.image(lights, safe_normals).astype(normals.dtype)
+    images = images * (imax[None] if imax.ndim else imax)
     if mask is not None:
-        images = jnp.where(mask, images, 0.0)
+        images = jnp.where(mask[None], images, 0.0)
     if heights is not None:
         heights = jnp.asarray(heights, dtype=normals.dtype)
         if heights.shape != shape or heights.ndim != 2:

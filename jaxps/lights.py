@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .geometry import unit_from_angles
+from .geometry import angles_from_unit
 
 __all__ = ["from_angles", "ring", "validate", "to_angles", "is_concrete"]
 
@@ -64,9 +64,11 @@ def from_angles(zenith_deg: ArrayLike, azimuth_deg: ArrayLike) -> Float[Array, "
             f"from_angles: light zenith must lie in [0, 90) degrees (the light must be above "
             f"the surface, facing the camera side); got {bad.tolist()}"
         )
-    return unit_from_angles(
-        jnp.deg2rad(jnp.asarray(zen.ravel())), jnp.deg2rad(jnp.asarray(azi.ravel()))
-    )
+    # Computed in NumPy float64 (the angles are concrete here), then converted: no per-shape
+    # compilation of eager JAX ops, and correctly rounded in float32 too.
+    z, a = np.deg2rad(zen.ravel()), np.deg2rad(azi.ravel())
+    unit = np.stack([np.sin(z) * np.cos(a), np.sin(z) * np.sin(a), np.cos(z)], axis=-1)
+    return jnp.asarray(unit, dtype=jnp.result_type(float))
 
 
 def ring(k: int, zenith_deg: float, azimuth0_deg: float = 0.0) -> Float[Array, "k 3"]:
@@ -82,10 +84,10 @@ def ring(k: int, zenith_deg: float, azimuth0_deg: float = 0.0) -> Float[Array, "
 
 def to_angles(lights: Float[Array, "K 3"]) -> tuple[Array, Array]:
     """Zenith and azimuth of each light, in **degrees** (azimuth in ``(-180, 180]``)."""
-    lights = jnp.asarray(lights)
-    zen = jnp.degrees(jnp.arctan2(jnp.linalg.norm(lights[:, :2], axis=-1), lights[:, 2]))
-    azi = jnp.degrees(jnp.arctan2(lights[:, 1], lights[:, 0]))
-    return zen, azi
+    # angles_from_unit reports azimuth 0 at the pole; a bare atan2 gives NaN on XLA:CPU
+    # for (flushed) denormal x and y components.
+    zen, azi = angles_from_unit(jnp.asarray(lights))
+    return jnp.degrees(zen), jnp.degrees(azi)
 
 
 def validate(

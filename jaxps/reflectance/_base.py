@@ -55,9 +55,15 @@ class AbstractReflectanceMap(eqx.Module):
         ``(K, *S)``. (A single normal ``(3,)`` gives ``(K,)``.) No input validation; use
         [`jaxps.render`][] for the checked, user-facing version.
         """
-        lights = jnp.asarray(lights)
-        normals = jnp.asarray(normals)
-        shape = normals.shape[:-1]
-        flat = normals.reshape(-1, 3)
-        per_light = jax.vmap(lambda l: jax.vmap(lambda n: self(l, n))(flat))
-        return per_light(lights).reshape((lights.shape[0],) + shape)
+        return _image(self, jnp.asarray(lights), jnp.asarray(normals))
+
+
+# Compiled as one computation (cached per map structure, shapes and dtypes): called eagerly,
+# the nested vmap would otherwise dispatch and compile every primitive separately, ~5-10x
+# slower on the first call for each image shape. Inside an outer jit it is simply inlined.
+@eqx.filter_jit
+def _image(rmap: AbstractReflectanceMap, lights: Array, normals: Array) -> Array:
+    shape = normals.shape[:-1]
+    flat = normals.reshape(-1, 3)
+    per_light = jax.vmap(lambda light: jax.vmap(lambda n: rmap(light, n))(flat))
+    return per_light(lights).reshape((lights.shape[0],) + shape)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,14 +54,28 @@ def _test_lights(n_zenith: int = 8, n_azimuth: int = 12) -> np.ndarray:
     return np.asarray(unit_from_angles(z.ravel(), a.ravel()))
 
 
-def _shadowed_normals(light: np.ndarray, n: int = 64) -> np.ndarray:
-    """Visible normals (n_z > 0) with iᵀn < 0, sampled on a grid."""
+def _visible_normals() -> np.ndarray:
+    """A grid of visible normals (n_z > 0)."""
     zen = np.deg2rad(np.linspace(1.0, 89.0, 16))
     azi = np.deg2rad(np.linspace(-180.0, 180.0, 24, endpoint=False))
     z, a = np.meshgrid(zen, azi, indexing="ij")
-    normals = np.asarray(unit_from_angles(z.ravel(), a.ravel()))
-    sel = normals @ light < -1e-3
-    return normals[sel][:n]
+    return np.asarray(unit_from_angles(z.ravel(), a.ravel()))
+
+
+# Jitted once per map structure; fixed shapes, so repeated checks do not recompile.
+@eqx.filter_jit
+def _image(rmap, lights, normals):
+    return rmap.image(lights, normals)
+
+
+@eqx.filter_jit
+def _principal_directions(rmap, lights):
+    return jax.vmap(rmap.principal_directions)(lights)
+
+
+@eqx.filter_jit
+def _profile(lobe, x):
+    return lobe.profile(x)
 
 
 def check_m_lobed(
@@ -81,13 +96,13 @@ def check_m_lobed(
     with jax.enable_x64(True):
         lights = _test_lights(n_zenith, n_azimuth)
         # Self-shadow: R must vanish for every visible normal facing away from the light.
-        shadow_vals = []
-        for light in lights[:: max(1, len(lights) // 12)]:
-            normals = _shadowed_normals(light)
-            if len(normals):
-                vals = jax.vmap(lambda n, l=light: rmap(jnp.asarray(l), n))(jnp.asarray(normals))
-                shadow_vals.append(float(jnp.max(jnp.abs(vals))))
-        worst_shadow = max(shadow_vals) if shadow_vals else 0.0
+        # One batched call over a fixed grid (per-light selections of varying length would
+        # recompile every primitive for every light).
+        sample = lights[:: max(1, len(lights) // 12)]
+        normals = _visible_normals()
+        vals = np.asarray(_image(rmap, jnp.asarray(sample), jnp.asarray(normals)), dtype=float)
+        shadowed = sample @ normals.T < -1e-3
+        worst_shadow = float(np.max(np.abs(vals[shadowed]))) if np.any(shadowed) else 0.0
         if worst_shadow > 1e-12:
             failures.append(
                 f"R is not zero in self-shadow (|R| up to {worst_shadow:.3g} for normals with "
@@ -112,7 +127,7 @@ def check_m_lobed(
 
         # 2-3. principal directions: unit, in the principal plane, same azimuth, ordered zenith.
         jl = jnp.asarray(lights)
-        dirs = np.asarray(jax.vmap(lambda l: rmap.principal_directions(l))(jl))  # (L, m-1, 3)
+        dirs = np.asarray(_principal_directions(rmap, jl), dtype=float)  # (L, m-1, 3)
         norms = np.linalg.norm(dirs, axis=-1)
         if np.max(np.abs(norms - 1.0)) > 1e-9:
             failures.append("a principal direction is not a unit vector")
@@ -148,7 +163,7 @@ def check_m_lobed(
         # 4. profiles positive and strictly increasing on (0, 1].
         x = jnp.linspace(1.0 / n_profile, 1.0, n_profile, dtype=jnp.float64)
         for j, lobe in enumerate(lobes, start=1):
-            phi = np.asarray(lobe.profile(x), dtype=float)
+            phi = np.asarray(_profile(lobe, x), dtype=float)
             if not np.all(np.isfinite(phi)):
                 failures.append(f"lobe {j} ({type(lobe).__name__}): profile Φ_{j} is not finite")
                 continue

@@ -18,6 +18,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from ..geometry import dot3
 from ._base import AbstractReflectanceMap, default_view
 from ._lobes import _check_param
 from ._math import as_float, positive_power
@@ -52,9 +53,9 @@ class PhongMirror(AbstractReflectanceMap):
         light = jnp.asarray(light)
         normal = jnp.asarray(normal)
         r = default_view(light.dtype) if view is None else jnp.asarray(view)
-        cos_i = jnp.dot(light, normal)
+        cos_i = dot3(light, normal)
         mirror = 2.0 * cos_i * normal - light
-        spec = positive_power(jnp.dot(mirror, r), self.exponent)
+        spec = positive_power(dot3(mirror, r), self.exponent)
         lit = cos_i > 0
         return self.k_a + jnp.where(lit, self.k_d * cos_i + self.k_s * spec, 0.0)
 
@@ -91,9 +92,9 @@ class BlinnPhong(AbstractReflectanceMap):
         normal = jnp.asarray(normal)
         r = default_view(light.dtype) if view is None else jnp.asarray(view)
         h = 0.5 * (light + r)
-        diffuse = jnp.maximum(jnp.dot(light, normal), 0.0)
+        diffuse = jnp.maximum(dot3(light, normal), 0.0)
         return self.k_a + self.k_d * diffuse + self.k_s * positive_power(
-            jnp.dot(normal, h), self.exponent
+            dot3(normal, h), self.exponent
         )
 
 
@@ -118,8 +119,8 @@ class LommelSeeliger(AbstractReflectanceMap):
         light = jnp.asarray(light)
         normal = jnp.asarray(normal)
         r = default_view(light.dtype) if view is None else jnp.asarray(view)
-        cos_i = jnp.dot(light, normal)
-        cos_e = jnp.dot(r, normal)
+        cos_i = dot3(light, normal)
+        cos_e = dot3(r, normal)
         lit = (cos_i > 0) & (cos_e > 0)
         denom = jnp.where(lit, cos_i + cos_e, 1.0)
         return jnp.where(lit, 2.0 * self.albedo * cos_i / denom, 0.0)
@@ -172,5 +173,5 @@ class KubePentland(AbstractReflectanceMap):
         light = jnp.asarray(light)
         normal = jnp.asarray(normal)
         r = default_view(light.dtype) if view is None else jnp.asarray(view)
-        nz = jnp.maximum(jnp.dot(r, normal), 1e-3)
-        return self.albedo * jnp.dot(light, normal) / nz
+        nz = jnp.maximum(dot3(r, normal), 1e-3)
+        return self.albedo * dot3(light, normal) / nz

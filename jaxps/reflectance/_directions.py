@@ -90,9 +90,22 @@ class ScaledZenithDirection(AbstractDirection):
     scale: Array = eqx.field(converter=as_float)
 
     def __call__(self, light, view=None):
+        # p = (sin(sθ) e, cos(sθ)) with e = i_xy/|i_xy|. Written as
+        # p_xy = [sin(sθ)/sin θ] i_xy/|i|, an even analytic function of θ times i_xy, so p
+        # is differentiable at the pole (θ = 0, where e is undefined) with ∂p_xy/∂i_xy = s.
         light = jnp.asarray(light)
         theta, _ = light_zenith_azimuth(light)
-        return _direction_from_zenith(light, self.scale * theta)
+        s = self.scale
+        t = s * theta
+        far = theta > 1e-4
+        theta_far = jnp.where(far, theta, 1.0)
+        ratio = jnp.where(
+            far,
+            jnp.sin(s * theta_far) / jnp.sin(theta_far),
+            s * (1.0 + (1.0 - s * s) * theta * theta / 6.0),
+        )
+        p_xy = ratio * light[:2] / jnp.linalg.norm(light)
+        return jnp.concatenate([p_xy, jnp.cos(t)[None]])
 
 
 class ZenithFunctionDirection(AbstractDirection):

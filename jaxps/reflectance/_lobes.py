@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..geometry import dot3
 from ..lights import is_concrete
 from ._directions import AbstractDirection, LightDirection, SpecularDirection
 from ._math import arccos_squared, as_float, positive_power
@@ -69,7 +70,7 @@ class AbstractLobe(eqx.Module):
     def __call__(self, light, normal, view=None) -> Float[Array, ""]:
         """$\\rho\\,\\Phi(p^\\top n)$ for one light and normal (no self-shadow applied)."""
         p = self.principal_direction(jnp.asarray(light), view)
-        return self.albedo * self.profile(jnp.dot(p, jnp.asarray(normal)))
+        return self.albedo * self.profile(dot3(p, jnp.asarray(normal)))
 
 
 class NormalLobe(AbstractLobe):
@@ -141,9 +142,13 @@ class TrowbridgeReitzLobe(AbstractLobe):
     def profile(self, x):
         # The formula is even in x; for x < 0 (facets facing away from n_s) it is held at its
         # value at x = 0, c^4, so that Φ stays continuous and non-decreasing on [-1, 1].
-        x = jnp.clip(jnp.asarray(x), 0.0, 1.0)
+        # Denominator written as c² + (1 − c²) sin²θ with sin²θ = 1 − x²; sin²θ is bounded
+        # below at −c²/2 (not clipped at x = 1, which would halve the slope at n = n_s and
+        # zero it where rounding gives x slightly above 1) so the denominator stays >= c²/2.
+        x = jnp.maximum(jnp.asarray(x), 0.0)
         c2 = self.roughness**2
-        d = c2 / (x * x * (c2 - 1.0) + 1.0)
+        sin2 = jnp.maximum(1.0 - x * x, -0.5 * c2)
+        d = c2 / (c2 + (1.0 - c2) * sin2)
         return d * d
 
 

@@ -22,14 +22,15 @@ _H_COEFFS = (
 
 
 def _arccos_squared_f32(x: Array) -> Array:
-    t = jnp.clip(jnp.abs(x), 0.0, 1.0)
-    u = 0.5 * (1.0 - t)  # in [0, 1/2]
+    neg = x < 0
+    # u = (1 - |x|)/2 in [0, 1/2]; slightly negative just above x = 1, where the polynomial
+    # continues the function analytically (value and slope continuous through x = 1).
+    u = jnp.maximum(0.5 * (1.0 - jnp.abs(x)), -1e-3)
     h = jnp.asarray(_H_COEFFS[-1], x.dtype)
     for c in _H_COEFFS[-2::-1]:
         h = h * u + c
-    pos_sq = 4.0 * u * h * h  # arccos(|x|)^2
-    neg = x < 0
-    a = 2.0 * jnp.sqrt(jnp.where(neg, u, 1.0)) * h  # arccos(|x|), only used for x < 0
+    pos_sq = 4.0 * u * h * h  # arccos(|x|)^2 for x >= 0
+    a = 2.0 * jnp.sqrt(jnp.where(neg, jnp.maximum(u, 1e-30), 1.0)) * h  # arccos(|x|), x < 0
     return jnp.where(neg, (jnp.pi - a) ** 2, pos_sq)
 
 
@@ -47,8 +48,16 @@ def arccos_squared(x: ArrayLike) -> Array:
     analytically ($-\operatorname{arccosh}(x)^2$), so value and slope stay continuous
     through $x = 1$; a clip at exactly $x = 1$ would halve the derivative there and zero it
     just above.
+
+    In float32 (and narrower) a branch-free polynomial is used instead, because XLA:CPU
+    lowers ``arcsin``/``arccos`` to ``atan2`` (~30× an ``exp``): for $x \ge 0$,
+    $4u\,P(u)^2$ with $P$ a degree-8 fit of $h$ on $[0, 1/2]$ (relative error < 7e-9), and
+    for $x < 0$, $(\pi - 2\sqrt{u'}P(u'))^2$ with $u' = (1 + x)/2$. It agrees with the
+    float64 path to float32 rounding (tested in tests/test_solver.py).
     """
     x = jnp.asarray(x)
+    if x.dtype in (jnp.float32, jnp.float16, jnp.bfloat16):
+        return _arccos_squared_f32(x)
     u = jnp.clip(0.5 * (1.0 - x), -1e-3, 1.0)
     small = u < 1e-3
     u_big = jnp.where(small, 0.25, u)

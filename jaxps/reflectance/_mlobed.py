@@ -18,6 +18,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..geometry import dot3
 from ._base import AbstractReflectanceMap
 from ._directions import LightDirection
 from ._lobes import (
@@ -64,7 +65,7 @@ class AbstractMLobedMap(AbstractReflectanceMap):
     def __call__(self, light, normal, view=None):
         light = jnp.asarray(light)
         normal = jnp.asarray(normal)
-        lit = jnp.dot(light, normal) > 0
+        lit = dot3(light, normal) > 0
         total = self.backscatter + sum(lobe(light, normal, view) for lobe in self.lobes)
         return jnp.where(lit, total, jnp.zeros_like(total))
 
@@ -126,7 +127,7 @@ class Lambertian(AbstractMLobedMap):
         return jnp.zeros_like(self.albedo)
 
     def __call__(self, light, normal, view=None):
-        c = jnp.dot(jnp.asarray(light), jnp.asarray(normal))
+        c = dot3(jnp.asarray(light), jnp.asarray(normal))
         return self.albedo * jnp.maximum(c, 0.0)
 
 
@@ -150,7 +151,8 @@ def tagare_eq12(
     $$R = \rho_{fsc}\exp\!\bigl(-(c\,\arccos(n_s^\top n))^2\bigr) + \rho_{norm}\,i^\top n
     + \rho_{bsc},\quad \rho_{fsc}=1,\ \rho_{norm}=0.5,\ \rho_{bsc}=0,\ c=2.578$$
 
-    (zero in self-shadow). It is not normalised: its maximum is about 1.37, so treat
+    (zero in self-shadow). It is not normalised: at $n = n_s$ it is
+    $1 + 0.5\cos(\theta_i/2)$, about 1.49 (the paper's witness values reach 1.37), so treat
     $I_{\max}$ as a free scale. Under the 25° three-light rig the normals of zenith 50° and
     20.83° at azimuth 0 give proportional intensity vectors (paper §VIII).
     """

@@ -228,43 +228,92 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     backend = opts["backend"]
     g0 = _lambertian_start(lights, images, sw)
     g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter)
-    restarted = jnp.zeros(g.shape[0], bool)
-    ambiguous = jnp.zeros(g.shape[0], bool)
-    if opts["multistart"]:
+    npx = g.shape[0]
+    state = dict(g=g, s=s, cost=cost, done=done, iters=iters)
+
+    def run_subset(sel, capacity, starts, steps):
+        """LM on the (at most ``capacity``) pixels where ``sel``: compacted, so the work is
+        proportional to the subset, not the image. Returns per-slot results and indices."""
+        idx = jnp.nonzero(sel, size=capacity, fill_value=npx)[0]
+        valid = idx < npx
+        gi = jnp.minimum(idx, npx - 1)
+        sw_i = sw[gi] * valid[:, None]
+        out = _run_backend(
+            backend, rmap, lights, images[gi], sw_i, None if imax is None else imax[gi],
+            starts[gi], opts, steps,
+        )
+        return idx, valid, gi, out
+
+    def merge(idx, take, new):
+        for k_, v in new.items():
+            cur = state[k_]
+            old = cur[jnp.minimum(idx, npx - 1)]
+            t = take.reshape(take.shape + (1,) * (v.ndim - 1))
+            state[k_] = cur.at[idx].set(jnp.where(t, v, old), mode="drop")
+
+    cap_small = max(64, _round_up(npx // 8, 8)) if npx > 64 else npx
+    cap_quarter = max(64, _round_up(npx // 4, 8)) if npx > 64 else npx
+    if opts["refine"] and backend == "fused":
+        # Stragglers (not converged in the fixed budget) continue on their own, so the whole
+        # image does not pay for the slowest pixels (cf. a vmapped while_loop).
+        sel = active & ~state["done"]
+        idx, valid, gi, (g2, s2, c2, d2, it2) = run_subset(sel, cap_small, state["g"], opts["refine_steps"])
+        take = valid & (c2 <= state["cost"][gi])
+        merge(idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + state["iters"][gi]))
+
+    restarted = jnp.zeros(npx, bool)
+    ambiguous = jnp.zeros(npx, bool)
+    mode = opts["multistart"]
+    if mode:
+        g, cost = state["g"], state["cost"]
+        scale = jnp.sum(images * images * sw * sw, axis=1) / jnp.maximum(jnp.sum(sw * sw, axis=1), 1.0)
+        nobs = jnp.sum(sw * sw, axis=1)
+        floor = 0.5 * nobs * (opts["ambiguity_rtol"] ** 2) * scale
+        if mode == "all" or lights.shape[0] <= 4:
+            sel, capacity = active, npx
+        else:
+            # More than four lights: Theorem 6.1's twin solutions are non-generic, so only
+            # suspicious pixels (not converged, or a cost well above the image's typical
+            # cost) get the second start.
+            typical = jnp.nanmedian(jnp.where(active, cost / jnp.maximum(scale, 1e-30), jnp.nan))
+            suspicious = (~state["done"]) | (cost > 10.0 * typical * scale + floor)
+            sel, capacity = active & suspicious, cap_quarter
         cands = _alt_starts(g, dtype)  # (N, C, 2)
         n_first = jax.vmap(normal_of)(g)
-        n_c = jax.vmap(jax.vmap(normal_of))(cands)
-        far = angular_error_deg(n_c, n_first[:, None, :]) > opts["restart_min_angle_deg"]
+        idx = jnp.nonzero(sel, size=capacity, fill_value=npx)[0]
+        valid = idx < npx
+        gi = jnp.minimum(idx, npx - 1)
+        n_c = jax.vmap(jax.vmap(normal_of))(cands[gi])
+        far = angular_error_deg(n_c, n_first[gi][:, None, :]) > opts["restart_min_angle_deg"]
+        im_i, sw_i = images[gi], sw[gi]
         if imax is None:
             cc = jax.vmap(
                 lambda gs, im, w: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, None))(gs)
-            )(cands, images, sw)
+            )(cands[gi], im_i, sw_i)
         else:
             cc = jax.vmap(
                 lambda gs, im, w, m: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, m))(gs)
-            )(cands, images, sw, imax)
+            )(cands[gi], im_i, sw_i, imax[gi])
         cc = jnp.where(far & jnp.isfinite(cc), cc, jnp.inf)
         best = jnp.argmin(cc, axis=1)
-        g_alt0 = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
-        g2, s2, cost2, done2, iters2 = _run_backend(backend, rmap, lights, images, sw, imax, g_alt0, opts, n_iter)
-        scale = jnp.sum(images * images * sw * sw, axis=1) / jnp.maximum(jnp.sum(sw * sw, axis=1), 1.0)
-        nobs = jnp.sum(sw * sw, axis=1)
+        g_alt0 = jnp.take_along_axis(cands[gi], best[:, None, None], axis=1)[:, 0]
+        starts = jnp.zeros_like(g).at[idx].set(g_alt0, mode="drop")
+        _, _, _, (g2, s2, cost2, done2, iters2) = run_subset(sel, capacity, starts, n_iter)
+        cost1 = cost[gi]
         # Costs closer than float resolution are ties: keep the first solution then.
         eps_rel = 1e-10 if dtype == jnp.float64 else 1e-5
-        tie = 0.5 * nobs * eps_rel**2 * scale
-        better = jnp.isfinite(cost2) & (cost2 < cost * (1.0 - 1e-3) - tie)
-        floor = 0.5 * nobs * (opts["ambiguity_rtol"] ** 2) * scale
-        c_best = jnp.minimum(cost, cost2)
-        c_other = jnp.maximum(cost, cost2)
-        both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
-        apart = angular_error_deg(jax.vmap(normal_of)(g2), n_first) > opts["ambiguity_angle_deg"]
-        ambiguous = both_fit & apart & done & done2
-        restarted = better & apart
-        g = jnp.where(better[:, None], g2, g)
-        s = jnp.where(better, s2, s)
-        cost = jnp.where(better, cost2, cost)
-        done = jnp.where(better, done2, done)
-        iters = jnp.where(better, iters2, iters)
+        tie = 0.5 * nobs[gi] * eps_rel**2 * scale[gi]
+        better = valid & jnp.isfinite(cost2) & (cost2 < cost1 * (1.0 - 1e-3) - tie)
+        c_best = jnp.minimum(cost1, cost2)
+        c_other = jnp.maximum(cost1, cost2)
+        both_fit = c_other <= jnp.maximum(2.0 * c_best, floor[gi])
+        apart = angular_error_deg(jax.vmap(normal_of)(g2), n_first[gi]) > opts["ambiguity_angle_deg"]
+        amb_i = valid & both_fit & apart & state["done"][gi] & done2
+        ambiguous = ambiguous.at[idx].set(amb_i, mode="drop")
+        restarted = restarted.at[idx].set(better & apart, mode="drop")
+        merge(idx, better, dict(g=g2, s=s2, cost=cost2, done=done2, iters=iters2))
+
+    g, s, cost, done, iters = (state[k_] for k_ in ("g", "s", "cost", "done", "iters"))
 
     if opts["loss"] != "l2":
         # Robust loss by iteratively reweighted least squares (IRLS): the weights of the
@@ -431,7 +480,7 @@ def solve(
     mask: Bool[ArrayLike, "*S"] | None = None,
     backend: str = "fused",
     max_steps: int | None = None,
-    multistart: bool = True,
+    multistart: bool | str = True,
     shadow_threshold: float | None = None,
     saturation: float | None = None,
     min_lights: int = 3,
@@ -461,7 +510,11 @@ def solve(
     - ``backend``: ``"fused"`` (default), ``"optimistix"`` or ``"jaxopt"``.
     - ``max_steps``: LM iterations (fused: fixed count, default 12 in float32 / 20 in
       float64; library backends: maximum, default 100).
-    - ``multistart``: run the restart safeguard and the ambiguity test (doubles the cost).
+    - ``multistart``: the restart safeguard and the ambiguity test. ``True`` (default,
+      "auto"): every pixel gets a second start when K ≤ 4 (where Theorem 6.1's twin
+      solutions occur); with more lights only suspicious pixels (not converged, or a cost
+      ten times the image's typical cost), up to 1/4 of a chunk. ``"all"``: every pixel.
+      ``False``: off.
     - ``shadow_threshold``: observations ≤ this are dropped as shadowed (default
       ``1e-3 × max(images)``).
     - ``saturation``: observations ≥ this are dropped as saturated (default: none).
@@ -477,9 +530,9 @@ def solve(
       ``robust_scale`` (intensity units; default 5 % of the pixel's brightest usable value).
       Gradients then treat the final weights as fixed.
     - ``chunk_size``: pixels per compiled call; all chunks reuse one compilation.
-    - ``refine_steps``: pixels still ``MAX_STEPS`` after the first pass are gathered and
-      solved again from the start with this many iterations (default ``4 × max_steps``;
-      0 disables). Not done under JAX transformations.
+    - ``refine_steps``: pixels not converged after the first ``max_steps`` iterations are
+      gathered (up to 1/8 of the pixels of a chunk) and continue for this many more
+      iterations (default ``3 × max_steps``; 0 disables). Fused backend only.
     - ``progress``: optional ``progress(done, total)`` callback after each chunk.
     - ``devices``: ``None`` (default device), ``"all"`` or a list of JAX devices: each
       chunk's pixel axis is sharded over them (e.g. CPU devices made with
@@ -514,11 +567,11 @@ def solve(
     if max_steps is None:
         max_steps = (20 if f64 else 12) if backend == "fused" else 100
     if refine_steps is None:
-        refine_steps = 4 * int(max_steps)
+        refine_steps = 3 * int(max_steps)
     opts = dict(
         backend=backend,
         max_steps=int(max_steps),
-        multistart=bool(multistart),
+        multistart=_multistart_mode(multistart),
         max_rotation=float(max_rotation),
         xtol=float(xtol if xtol is not None else (1e-10 if f64 else 2e-6)),
         noise_std=noise_std,
@@ -529,6 +582,7 @@ def solve(
         robust_scale=None if robust_scale is None else float(robust_scale),
         irls_passes=3,
         restart_min_angle_deg=8.0,
+        refine=bool(refine_steps),
         library_max_steps=int(max_steps),
         library_rtol=1e-8 if f64 else 1e-5,
         library_atol=1e-10 if f64 else 1e-6,
@@ -539,7 +593,7 @@ def solve(
     )
     npx = clean.shape[0]
     if traced or npx == 0:
-        out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, jnp.int32(opts['max_steps']), dict(opts, max_steps=None))
+        out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, jnp.int32(opts['max_steps']), dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps)))
         return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
 
     # Concrete inputs: solve only the active pixels, in fixed-size chunks (one compilation).
@@ -564,7 +618,7 @@ def solve(
         clean_np = clean
         n_steps = jnp.int32(opts["max_steps"])
         # The fused backend's iteration count is traced: drop it from the static options.
-        opts_c = dict(opts, max_steps=None) if backend == "fused" else opts
+        opts_c = dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps))
         pieces = []
         for c in range(n_chunks):
             sl = idx_p[c * csize:(c + 1) * csize]
@@ -576,32 +630,18 @@ def solve(
                 progress(min((c + 1) * csize, n_act), n_act)
         for key in pieces[0]:
             results[key] = jnp.concatenate([p[key] for p in pieces], axis=0)[:n_act]
-        if refine_steps:
-            # Stragglers (not converged in the fixed budget) get a second, longer run on their
-            # own, so the whole image does not pay for the slowest pixels.
-            slow = np.nonzero(np.asarray(results["status"]) == int(Status.MAX_STEPS))[0]
-            if slow.size:
-                # Same compiled function (the iteration count is a traced argument) when the
-                # straggler batch fits the chunk size used above; large images use 8192-pixel
-                # batches (one extra compilation, amortised).
-                bsize = csize if csize <= 8192 else _round_up(8192, max(n_dev, 1))
-                n_refine = jnp.int32(refine_steps) if backend == "fused" else n_steps
-                opts2 = opts_c if backend == "fused" else dict(opts_c, library_max_steps=int(refine_steps))
-                fixed = []
-                for c in range(math.ceil(slow.size / bsize)):
-                    sel = slow[c * bsize:(c + 1) * bsize]
-                    padn = bsize - sel.size
-                    sl = idx[np.concatenate([sel, np.full(padn, sel[0])])]
-                    act = jnp.asarray(np.concatenate([np.ones(sel.size, bool), np.zeros(padn, bool)]))
-                    o = _solve_core_jit(rmap, lights, clean[sl], sw[sl], None if imax_flat is None else imax_flat[sl], act, n_refine, opts2)
-                    fixed.append((sel, o))
-                for sel, o in fixed:
-                    improved = np.asarray(o["status"][: sel.size]) != int(Status.MAX_STEPS)
-                    take = jnp.asarray(sel[improved])
-                    for key in results:
-                        results[key] = results[key].at[take].set(o[key][: sel.size][improved])
     out = _scatter(results, jnp.asarray(idx), npx, dtype)
     return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
+
+
+def _multistart_mode(m):
+    if m in (True, "auto"):
+        return True
+    if m in (False, None, "off"):
+        return False
+    if m == "all":
+        return "all"
+    raise ValueError(f"solve: multistart must be True/'auto', 'all' or False, got {m!r}")
 
 
 def _round_up(x, m):

@@ -1,0 +1,616 @@
+r"""The ``jaxps`` command line: ``demo``, ``solve`` and ``uniqueness``.
+
+```sh
+jaxps demo                                        # the paper's sphere, Lambertian vs eq. (12)
+jaxps solve DATA/ballPNG --map tagare-eq12 --out results/ball
+jaxps uniqueness --map tagare-eq12 --zenith 25 --azimuths 0 120 -120 --plot J.png
+```
+
+Every subcommand's ``--help`` lists its options; exit codes (`EXIT_CODES`) are the same for
+all of them. Errors in the data or the arguments print **one line**
+``jaxps: error: <message>`` on stderr, with no traceback (``--debug`` shows it), and outputs
+are written all-or-nothing (`jaxps.io.OutputDir`): a failed run leaves no output directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import traceback
+from pathlib import Path
+
+__all__ = ["main", "build_parser", "EXIT_CODES"]
+
+#: Exit status of ``jaxps`` by meaning.
+EXIT_OK = 0
+EXIT_UNEXPECTED = 1
+EXIT_USAGE = 2
+EXIT_DATA = 3
+EXIT_OUTPUT_EXISTS = 4
+EXIT_NOT_UNIQUE = 5
+EXIT_INTERRUPTED = 130
+
+EXIT_CODES = {
+    EXIT_OK: "success",
+    EXIT_UNEXPECTED: "unexpected error (a bug: please report it with the --debug traceback)",
+    EXIT_USAGE: "usage error: bad or missing command-line arguments",
+    EXIT_DATA: "data error: a missing, corrupt or inconsistent input file",
+    EXIT_OUTPUT_EXISTS: "the output exists and was not replaced (pass --force), or may not be",
+    EXIT_NOT_UNIQUE: "uniqueness --strict only: the rig is not unique (Theorem 6.1)",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C); nothing half-written is left",
+}
+
+_EPILOG = "exit codes:\n" + "\n".join(f"  {c:>3}  {m}" for c, m in EXIT_CODES.items())
+
+
+class OutputExistsError(Exception):
+    """The output path exists and may not be (over)written: exit code 4."""
+
+
+class UsageError(Exception):
+    """A command-line value is invalid in a way argparse cannot check: exit code 2."""
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers shared by the subcommands
+
+
+def _err(msg: str) -> None:
+    print(f"jaxps: error: {' '.join(str(msg).splitlines())}", file=sys.stderr)
+
+
+def check_output(path, force: bool) -> Path:
+    """Fail early (before any long computation) if ``path`` may not be written.
+
+    **Raises** `OutputExistsError` for an existing non-empty directory without ``force`` or
+    one that jaxps did not write; `jaxps.io.DataError` for other problems.
+    """
+    from .io import DataError, check_output_dir
+
+    p = Path(path)
+    try:
+        return check_output_dir(p, overwrite=force)
+    except DataError as e:
+        if p.is_dir():
+            raise OutputExistsError(str(e)) from None
+        raise
+
+
+def _check_output_file(path, force: bool) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        raise OutputExistsError(f"{p}: is a directory; give a file name such as J.png")
+    if p.exists() and not force:
+        raise OutputExistsError(f"{p}: file exists; choose another name or pass --force")
+    return p
+
+
+class ProgressBar:
+    """A text progress bar on a stream for the solver's ``progress(done, total)`` callback.
+
+    On a terminal it redraws one line (``\\r``); otherwise (a log file, a pipe) it prints a
+    line per update. Disabled, it does nothing.
+    """
+
+    def __init__(self, label: str = "solving", *, stream=None, enabled: bool = True,
+                 width: int = 30):
+        self.label = label
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = enabled
+        self.width = width
+        self.start = time.perf_counter()
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.last = ""
+
+    def begin(self, total: int) -> None:
+        if self.enabled:
+            self._draw(0, total, note=" (compiling)")
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.enabled:
+            self._draw(done, total)
+
+    def _draw(self, done: int, total: int, note: str = "") -> None:
+        frac = done / total if total else 1.0
+        fill = int(round(frac * self.width))
+        el = time.perf_counter() - self.start
+        eta = f", ~{el * (1 - frac) / frac:.0f} s left" if 0 < frac < 1 else ""
+        bar = "#" * fill + "." * (self.width - fill)
+        line = (f"{self.label}: [{bar}] {100 * frac:5.1f}% {done}/{total} px, "
+                f"{el:.1f} s{eta}{note}")
+        if self.tty:
+            pad = " " * max(0, len(self.last) - len(line))
+            end = "\n" if done >= total and total else ""
+            self.stream.write("\r" + line + pad + end)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+        self.last = line
+
+
+def _map_from_name(name: str):
+    from .reflectance import by_name
+
+    try:
+        return by_name(name)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def _fmt(x, spec=".3f") -> str:
+    return "—" if x is None else format(x, spec)
+
+
+# ---------------------------------------------------------------------------------------------
+# jaxps solve
+
+
+def _load_folder(args):
+    """Images, lights, mask and ground truth from a DiLiGenT folder or a plain image folder."""
+    import numpy as np
+
+    from .io import (
+        DataError,
+        divide_intensities,
+        linearize,
+        load_diligent,
+        load_images,
+        load_lights,
+        read_image,
+    )
+
+    d = Path(args.data)
+    if not d.exists():
+        raise DataError(d, "no such file or directory", "give the data folder")
+    if d.is_dir() and (d / "filenames.txt").exists():
+        ds = load_diligent(d, linearize=args.gamma, grey=args.grey)
+        images, lights, mask, gt = ds.images, ds.lights, ds.mask, ds.normals_gt
+        layout = "DiLiGenT"
+        if args.lights is not None:
+            lf = load_lights(args.lights)
+            if len(lf.directions) != len(images):
+                raise DataError(
+                    args.lights,
+                    f"has {len(lf.directions)} lights but {d}/filenames.txt lists "
+                    f"{len(images)} images",
+                    "give one light per image",
+                )
+            lights = lf.directions
+    else:
+        images = load_images(d)
+        layout = "image folder" if d.is_dir() else "image stack"
+        light_path = args.lights
+        if light_path is None and d.is_dir():
+            for cand in ("lights.json", "lights.csv", "light_directions.txt", "lights.txt"):
+                if (d / cand).exists():
+                    light_path = d / cand
+                    break
+        if light_path is None:
+            raise DataError(
+                d, "no light file found (lights.json, lights.csv or light_directions.txt)",
+                "pass --lights FILE",
+            )
+        lf = load_lights(light_path)
+        lights = lf.directions
+        if len(lights) != len(images):
+            raise DataError(
+                light_path,
+                f"has {len(lights)} lights for {len(images)} images in {d}",
+                "give one light per image, in the images' order",
+            )
+        if args.gamma is not None:
+            images = linearize(images, gamma=float(args.gamma))
+        if lf.intensities is not None:
+            images = divide_intensities(images, lf.intensities)
+        if args.grey and images.ndim == 4:
+            from .io import to_grey
+
+            images = to_grey(images)
+        mask = None
+        mpath = Path(args.mask) if args.mask else (d / "mask.png" if d.is_dir() else None)
+        if mpath is not None and (args.mask or mpath.exists()):
+            m = read_image(mpath)
+            mask = (m.max(axis=-1) if m.ndim == 3 else m) > 0
+        gt = None
+    if args.mask is not None and layout == "DiLiGenT":
+        m = read_image(args.mask)
+        mask = (m.max(axis=-1) if m.ndim == 3 else m) > 0
+    if mask is not None and mask.shape != images.shape[1:3]:
+        raise DataError(
+            args.mask or d / "mask.png",
+            f"mask size {mask.shape[1]}x{mask.shape[0]} differs from the images "
+            f"({images.shape[2]}x{images.shape[1]})",
+            "give a mask of the image size",
+        )
+    return np.asarray(images), np.asarray(lights), mask, gt, layout
+
+
+def _auto_map(images_grey, lights, mask, imax, out_stream):
+    """``--map auto``: joint fit of a three-lobed map (Torrance–Sparrow forescatter, normal
+    lobe, backscatter) on a subsample of the object's pixels (`jaxps.fit.joint`)."""
+    import numpy as np
+
+    from .reflectance import by_name
+
+    try:
+        from .fit import joint
+    except ImportError as e:
+        raise UsageError(
+            f"--map auto needs jaxps.fit.joint, which is not available here ({e}); "
+            "choose a named map"
+        ) from None
+    k, h, w = images_grey.shape
+    inside = np.ones((h, w), bool) if mask is None else mask
+    inside = inside & np.all(np.isfinite(images_grey), axis=0)
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        from .io import DataError
+
+        raise DataError(None, "--map auto: no pixel inside the mask to fit the map to", "")
+    rng = np.random.default_rng(0)
+    sel = np.sort(rng.choice(idx, size=min(idx.size, 1500), replace=False))
+    flat = images_grey.reshape(k, -1)[:, sel]
+    rmap0 = by_name("torrance-sparrow")
+    t0 = time.perf_counter()
+    kwargs = {} if imax is None else {"imax": imax}
+    res = joint(flat, lights, rmap0, **kwargs)
+    print(f"--map auto: joint fit of a three-lobed Torrance-Sparrow map on {sel.size} pixels "
+          f"({time.perf_counter() - t0:.1f} s)", file=out_stream)
+    print(str(res.report), file=out_stream)
+    return res.rmap, res
+
+
+def _cmd_solve(args) -> int:
+    import numpy as np
+
+    from . import Status
+    from . import solve as ps_solve
+    from .integrate import integrate
+    from .io import DataError, angular_error_stats, channel_albedo, to_grey, write_results
+
+    t_start = time.perf_counter()
+    if args.imax is not None and not (np.isfinite(args.imax) and args.imax > 0):
+        raise UsageError(f"--imax must be a positive number, got {args.imax}")
+    if args.gamma is not None and not (np.isfinite(args.gamma) and args.gamma > 0):
+        raise UsageError(f"--gamma must be a positive number, got {args.gamma}")
+    if args.chunk_size < 1:
+        raise UsageError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    rmap = None if args.map == "auto" else _map_from_name(args.map)
+    check_output(args.out, args.force)  # before the long part
+
+    images, lights, mask, gt, layout = _load_folder(args)
+    colour = images.ndim == 4
+    grey = to_grey(images) if colour else images
+    k, h, w = grey.shape
+    npx = int(mask.sum()) if mask is not None else h * w
+    print(f"jaxps solve: {args.data} ({layout}, {k} images {w}x{h}"
+          f"{', colour (solved on grey)' if colour else ''}, {npx} pixels to solve)")
+    fit = None
+    if rmap is None:
+        rmap, fit = _auto_map(grey, lights, mask, args.imax, sys.stdout)
+    eq = f"normalized eq. (17), I_max = {args.imax:g}" if args.imax else "unnormalized eq. (16)"
+    print(f"map: {args.map} ({type(rmap).__name__}); {eq}")
+
+    bar = ProgressBar("solving", enabled=not args.quiet)
+    bar.begin(npx)
+    try:
+        res = ps_solve(grey, lights, rmap, imax=args.imax, mask=mask, progress=bar,
+                       chunk_size=args.chunk_size)
+    except ValueError as e:  # lights/images the solver cannot use (coplanar, K < 3, ...)
+        raise DataError(args.data, f"cannot solve: {e}", "check the lights and the images") \
+            from None
+    status = np.asarray(res.status)
+    normals = np.asarray(res.normals, dtype=np.float32)
+    solved = np.linalg.norm(normals, axis=-1) > 0
+    normals = np.where(solved[..., None], normals, np.float32(np.nan))
+    imax = np.asarray(res.imax)
+
+    depth = None
+    if args.integrate != "none" and solved.any():
+        dom = solved if mask is None else (solved & mask)
+        method = args.integrate
+        depth = np.asarray(integrate(np.where(dom[..., None], normals, 0.0), dom, method=method))
+        depth = np.where(dom, depth, np.nan).astype(np.float32)
+
+    albedo = None
+    if colour:
+        shading = np.asarray(rmap.image(np.asarray(lights, np.float32),
+                                        np.where(solved[..., None], normals, 0.0)))
+        albedo = channel_albedo(images, shading, mask=solved)
+
+    settings = {
+        "command": "solve",
+        "data": str(args.data),
+        "layout": layout,
+        "map": args.map,
+        "map_repr": repr(rmap),
+        "equation": "normalized (17)" if args.imax else "unnormalized (16)",
+        "imax": args.imax,
+        "gamma": args.gamma,
+        "integrate": args.integrate,
+        "lights": np.asarray(lights).tolist(),
+    }
+    if fit is not None:
+        settings["auto_fit"] = {"report": str(fit.report), "imax": fit.imax
+                                if np.ndim(fit.imax) == 0 else None}
+    status_names = {int(s): s.name for s in Status}
+    summary = write_results(
+        args.out, normals, mask=mask, imax=imax, albedo=albedo, depth=depth, status=status,
+        status_names=status_names, normals_gt=gt, settings=settings, overwrite=args.force,
+        mesh=None if depth is None else "ply",
+    )
+    stats = summary["statistics"]
+    counts = ", ".join(f"{n} {c}" for n, c in stats.get("status_counts", {}).items())
+    print(f"status: {counts}")
+    if gt is not None:
+        _, es = angular_error_stats(normals, gt, mask)
+        print(f"angular error vs ground truth [deg] over {es['count']} pixels "
+              f"({es['failed']} unsolved): mean {_fmt(es['mean'])}, median "
+              f"{_fmt(es['median'])}, p90 {_fmt(es['p90'])}, rms {_fmt(es['rms'])}, "
+              f"max {_fmt(es['max'])}")
+    if depth is not None:
+        print(f"depth: integrated ({args.integrate}) over {int(np.isfinite(depth).sum())} "
+              "pixels")
+    print(f"wrote {args.out}/ ({', '.join(summary['files'])}) in "
+          f"{time.perf_counter() - t_start:.1f} s")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# jaxps uniqueness
+
+
+def _cmd_uniqueness(args) -> int:
+    import numpy as np
+
+    from . import lights as lights_mod
+    from . import uniqueness as u
+
+    rmap = _map_from_name(args.map)
+    zen = np.asarray(args.zenith, dtype=float)
+    azi = np.asarray(args.azimuths, dtype=float)
+    if zen.size not in (1, azi.size):
+        raise UsageError(
+            f"--zenith takes one value or one per light ({azi.size}), got {zen.size}"
+        )
+    if azi.size < 3:
+        raise UsageError(f"--azimuths needs at least 3 lights, got {azi.size}")
+    if args.resolution < 8:
+        raise UsageError(f"--resolution must be >= 8, got {args.resolution}")
+    try:
+        rig = lights_mod.from_angles(zen if zen.size > 1 else zen.item(), azi)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    plot = _check_output_file(args.plot, args.force) if args.plot else None
+
+    t0 = time.perf_counter()
+    print(f"jaxps uniqueness: map {args.map}, {len(rig)} lights at zenith "
+          f"{', '.join(f'{z:g}' for z in np.atleast_1d(zen))}°, azimuths "
+          f"{', '.join(f'{a:g}' for a in azi)}°")
+    try:
+        rep = u.theorem61(rmap, rig, resolution=args.resolution, search=False if args.no_search
+                          else None)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    print()
+    print(rep)
+    print()
+    print(rep.normalized)
+    print()
+    print(u.completeness(rig))
+    if plot is not None:
+        import matplotlib
+
+        from .io import atomic_write_bytes
+
+        if "matplotlib.pyplot" not in sys.modules:
+            matplotlib.use("Agg")
+        from .plotting import figure_png, jacobian_disc
+
+        fmt = plot.suffix.lower().lstrip(".") or "png"
+        if fmt not in ("png", "pdf", "svg"):
+            raise UsageError(f"--plot: unsupported picture type {plot.suffix!r}; use .png, "
+                             ".pdf or .svg")
+        fig = jacobian_disc(report=rep)
+        if fmt == "png":
+            data = figure_png(fig)
+        else:
+            import io
+
+            import matplotlib.pyplot as plt
+
+            buf = io.BytesIO()
+            fig.savefig(buf, format=fmt, bbox_inches="tight")
+            plt.close(fig)
+            data = buf.getvalue()
+        if plot.parent and not plot.parent.exists():
+            plot.parent.mkdir(parents=True)
+        atomic_write_bytes(plot, data)
+        print(f"\nwrote {plot} (J of eq. (44) over the disc of visible normals)")
+    print(f"({time.perf_counter() - t0:.1f} s)")
+    if args.strict and not rep.unique:
+        return EXIT_NOT_UNIQUE
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# jaxps demo
+
+
+def _cmd_demo(args) -> int:
+    from ._demo import run_demo
+
+    if args.size < 16 or args.size > 512:
+        raise UsageError(f"--size must be between 16 and 512, got {args.size}")
+    if not (0 <= args.noise < 0.5):
+        raise UsageError(f"--noise must lie in [0, 0.5), got {args.noise}")
+    check_output(args.out, args.force)
+    run_demo(args.out, size=args.size, noise=args.noise, force=args.force,
+             pictures=not args.no_pictures, quiet=args.quiet)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# the parser
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxps`` argument parser (subcommands ``demo``, ``solve``, ``uniqueness``)."""
+    from .reflectance import MAP_NAMES
+
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the full traceback on errors")
+
+    p = argparse.ArgumentParser(
+        prog="jaxps",
+        description=(
+            "Differentiable photometric stereo for non-Lambertian (m-lobed) surfaces "
+            "(Tagare & deFigueiredo, IEEE TPAMI 13(2), 1991). Frame: x right, y up, z to the "
+            "camera; normals.npy is (H, W, 3) with row 0 at the top of the image."
+        ),
+        epilog=_EPILOG, formatter_class=_Formatter, parents=[common],
+    )
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"jaxps {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    d = sub.add_parser(
+        "demo", parents=[common], formatter_class=_Formatter, epilog=_EPILOG,
+        help="the paper's sphere: Lambertian vs eq. (12), depth, pictures",
+        description=(
+            "Render the paper's experiment (SPEC §6): a sphere of the eq. (12) material "
+            "(Torrance-Sparrow forescatter c = 2.578 plus a Lambertian lobe) under three lights "
+            "at zenith 25°, azimuths 0/120/-120°, with noise and 16-bit quantisation. Solve the "
+            "normalized equation (17) (I_max = 1) with the Lambertian map and with eq. (12), "
+            "print a table of angular errors, integrate the eq. (12) normals to depth, solve "
+            "the unnormalized equation (16) to count the pixels Theorem 6.1 makes ambiguous, "
+            "and write the results and pictures into OUT."
+        ),
+    )
+    d.add_argument("--out", default="jaxps-demo", help="output directory")
+    d.add_argument("--size", type=int, default=64, help="image size N (N x N pixels)")
+    d.add_argument("--noise", type=float, default=0.005,
+                   help="Gaussian noise, as a fraction of I_max")
+    d.add_argument("--force", action="store_true",
+                   help="replace OUT if it is an earlier jaxps output")
+    d.add_argument("--no-pictures", action="store_true", help="skip the matplotlib pictures")
+    d.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
+    d.set_defaults(func=_cmd_demo)
+
+    s = sub.add_parser(
+        "solve", parents=[common], formatter_class=_Formatter, epilog=_EPILOG,
+        help="solve a data folder for normals, I_max and depth",
+        description=(
+            "The whole pipeline on a data folder: load, solve every pixel (eq. 16, or eq. 17 "
+            "with --imax), integrate to depth, write OUT (normals.npy (H, W, 3), normals.png, "
+            "imax.npy, albedo.npy for colour, depth.npy/.png, mesh.ply, status.npy, "
+            "error_deg.npy when ground truth exists, summary.json).\n\n"
+            "DATA is a DiLiGenT-layout folder (filenames.txt, light_directions.txt, "
+            "[light_intensities.txt, mask.png, Normal_gt.mat/.png], the images), or a folder "
+            "of images (.png/.tif/.npy, natural order) with a light file (--lights, or "
+            "lights.json / lights.csv / light_directions.txt in the folder) and an optional "
+            "mask.png, or one image-stack file (.npy/.tif) with --lights.\n\n"
+            "--map auto fits a three-lobed map (Torrance-Sparrow forescatter, normal lobe, "
+            "backscatter) to the data with the joint fit of jaxps.fit, prints the fit report "
+            "and solves with the fitted map."
+        ),
+    )
+    s.add_argument("data", metavar="DATA", help="data folder (or image stack file)")
+    s.add_argument("--map", required=True, choices=list(MAP_NAMES) + ["auto"],
+                   help="reflectance map")
+    s.add_argument("--out", required=True, help="output directory (must not exist, or --force)")
+    s.add_argument("--imax", type=float, default=None,
+                   help="known I_max: solve the normalized equation (17); default: "
+                        "unnormalized (16), I_max per pixel")
+    s.add_argument("--gamma", type=float, default=None,
+                   help="linearise the images, E = v**gamma (default: data are linear)")
+    s.add_argument("--lights", default=None,
+                   help="light file (.json, .csv, .txt) for a plain image folder")
+    s.add_argument("--mask", default=None, help="mask image (non-zero = object)")
+    s.add_argument("--integrate", default="auto", choices=["auto", "fft", "dct", "masked", "none"],
+                   help="normal integration (auto: masked Poisson over the solved pixels)")
+    s.add_argument("--grey", action="store_true",
+                   help="convert colour images to grey (no per-channel albedo)")
+    s.add_argument("--chunk-size", type=int, default=16384,
+                   help="pixels per compiled solver call (progress granularity)")
+    s.add_argument("--force", action="store_true",
+                   help="replace OUT if it is an earlier jaxps output")
+    s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_solve)
+
+    u = sub.add_parser(
+        "uniqueness", parents=[common], formatter_class=_Formatter, epilog=_EPILOG,
+        help="Theorem 6.1 / completeness report for a rig, and the J picture",
+        description=(
+            "Is (I_max, n) globally unique for this map and rig? Prints the Theorem 6.1 report "
+            "(sign of J of eq. (44) over the lit region A, min/max of J, a witness pair when "
+            "not unique), the normalized-equation checks (Lemmas 5.1-5.3, Theorems 5.1-5.3, "
+            "bound (30)) and the completeness report (Theorem 7.1); with --plot, draws J over "
+            "the (theta, phi) disc (the paper's Fig. 16). Angles in degrees; azimuth from +x "
+            "counter-clockwise, zenith from the view direction."
+        ),
+    )
+    u.add_argument("--map", required=True, choices=list(MAP_NAMES), help="reflectance map")
+    u.add_argument("--zenith", type=float, nargs="+", required=True, metavar="DEG",
+                   help="light zenith: one value for all lights, or one per light")
+    u.add_argument("--azimuths", type=float, nargs="+", required=True, metavar="DEG",
+                   help="light azimuths (K >= 3)")
+    u.add_argument("--resolution", type=int, default=60,
+                   help="zenith samples of the (theta, phi) grid (azimuth: 4x)")
+    u.add_argument("--plot", default=None, metavar="FILE",
+                   help="write the J picture (.png, .pdf or .svg)")
+    u.add_argument("--no-search", action="store_true",
+                   help="skip the global witness search (faster; no witness pair)")
+    u.add_argument("--strict", action="store_true",
+                   help=f"exit with {EXIT_NOT_UNIQUE} when (I_max, n) is not unique")
+    u.add_argument("--force", action="store_true", help="overwrite the --plot file")
+    u.set_defaults(func=_cmd_uniqueness)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``jaxps`` with ``argv`` (default ``sys.argv[1:]``); **returns** the exit code
+    (`EXIT_CODES`)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version (0) or a usage error (2)
+        return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
+    debug = getattr(args, "debug", False)
+    from .io import DataError
+
+    try:
+        return int(args.func(args))
+    except BaseException as e:  # noqa: B036 - mapped to exit codes below, never swallowed
+        if isinstance(e, SystemExit):
+            raise
+        if debug:
+            traceback.print_exception(e)
+        msg = str(e)
+        if isinstance(e, DataError):
+            code = EXIT_DATA
+        elif isinstance(e, OutputExistsError):
+            code = EXIT_OUTPUT_EXISTS
+        elif isinstance(e, UsageError):
+            code = EXIT_USAGE
+        elif isinstance(e, KeyboardInterrupt):
+            msg = "interrupted"
+            code = EXIT_INTERRUPTED
+        elif isinstance(e, Exception):
+            msg = f"unexpected {type(e).__name__}: {e} (run with --debug for the traceback)"
+            code = EXIT_UNEXPECTED
+        else:
+            raise
+        _err(msg)
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

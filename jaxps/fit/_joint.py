@@ -1,0 +1,373 @@
+r"""Joint fit: the map's parameters with unknown normals, as a bilevel problem.
+
+Inner problem, per pixel $p$ (solved by [`jaxps.solve`][], with its restart safeguard by
+default): the normal in the gradient chart $g_p$ and, for the unnormalized equation (16),
+$s_p = I_{\max,p}$,
+
+$$x_p^*(\theta) = \arg\min_{x}\ C_p(x; \theta),\qquad
+C_p = \tfrac12\textstyle\sum_l w_{lp}\bigl(s_p R(i_l, n(g_p); \theta) - I_{lp}\bigr)^2 .$$
+
+Outer problem: $\min_\theta L(\theta) = \sum_p C_p(x_p^*(\theta); \theta)$, by
+Levenberg–Marquardt on the residuals $e_{lp}(\theta) = w_{lp}(s_p^* R(i_l, n_p^*; \theta)
+- I_{lp})$ whose Jacobian is given by the implicit function theorem, pixel by pixel
+(nothing is unrolled):
+
+$$\frac{de}{d\theta} = \frac{\partial e}{\partial\theta} + \frac{\partial e}{\partial x}
+\frac{dx^*}{d\theta},\qquad
+\frac{dx^*}{d\theta} = -\Bigl(\nabla^2_{xx} C_p\Bigr)^{-1}\nabla^2_{x\theta} C_p .$$
+
+(With the Gauss–Newton Hessians this is the variable-projection Jacobian of Golub & Pereyra,
+1973: the parameter Jacobian projected off the span of the per-pixel unknowns.) Its
+gradient $J^\top e$ equals ``jax.grad`` of [`bilevel_loss`][jaxps.fit.bilevel_loss], which
+differentiates through [`jaxps.solve`][] by the solver's own implicit adjoint.
+
+**Gauge.** With ``imax=None`` every pixel has its own $I_{\max}$: the map's overall scale is
+not identified, and (unless ``fixed`` is given) the first albedo is held at its start value;
+the other albedos, $b$ and the shape parameters are then fitted relative to it. With a known
+``imax`` (eq. 17) all parameters are absolute.
+
+**Well-posedness** ([`jaxps.fit._report`]): redundancy $M - P - d\,N_{px}$ (with 3 lights and
+unknown $I_{\max}$ there is none: every $\theta$ fits exactly), the condition number of the
+outer Gauss–Newton Hessian with its flattest direction, the parameters' relative standard
+deviations, the fraction of ``AMBIGUOUS`` pixels in the final multi-start solve (Theorem 6.1),
+and a multi-start check: ``n_starts`` outer fits from different starts; equal losses with
+different parameters ⇒ not unique.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import ArrayLike
+
+from ..lights import validate
+from ..solver import Status, solve
+from ..solver._problem import full_cost, residuals
+from ._calibrate import _auto_gauge, leaf_value
+from ._lm import levenberg_marquardt
+from ._params import Packer
+from ._report import FitReport, FitResult, analyse, make_params
+
+__all__ = ["joint", "bilevel_loss"]
+
+
+def _prepare(images, lights, imax, mask, shadow_threshold):
+    images = jnp.asarray(images)
+    if not jnp.issubdtype(images.dtype, jnp.floating):
+        images = images.astype(jnp.result_type(float))
+    k = images.shape[0]
+    shape = tuple(images.shape[1:])
+    lights = validate(lights, min_lights=3).astype(images.dtype)
+    if lights.shape[0] != k:
+        raise ValueError(f"joint: {k} images for {lights.shape[0]} lights")
+    flat = images.reshape(k, -1)
+    finite = jnp.isfinite(flat)
+    clean = jnp.where(finite, flat, 0.0)
+    thr = float(1e-3 * jnp.max(clean)) if shadow_threshold is None else float(shadow_threshold)
+    m = jnp.ones(flat.shape[1], bool) if mask is None else jnp.asarray(mask, bool).reshape(-1)
+    imax_flat = None
+    if imax is not None:
+        imax_flat = jnp.broadcast_to(jnp.asarray(imax, images.dtype), shape).reshape(-1)
+    return clean, lights, m, imax_flat, thr, shape
+
+
+def _solved(st):
+    """Pixels the solver worked on (converged, out of steps, or ambiguous)."""
+    return ((st == int(Status.CONVERGED)) | (st == int(Status.MAX_STEPS))
+            | (st == int(Status.AMBIGUOUS)))
+
+
+def _x_of(normals, s, imax_given):
+    nz = jnp.maximum(normals[:, 2], 1e-6)
+    g = jnp.stack([-normals[:, 0] / nz, -normals[:, 1] / nz], axis=1)
+    return g if imax_given else jnp.concatenate([g, s[:, None]], axis=1)
+
+
+def _pixel_jacobian(x, u, build, lights, images, sw, imax_p):
+    """Total Jacobian ``(K, P)`` of one pixel's residuals by the implicit function theorem."""
+
+    def e_fn(xx, uu):
+        return residuals(xx, build(uu), lights, images, sw, imax_p)
+
+    def c_fn(xx, uu):
+        return full_cost(xx, build(uu), lights, images, sw, imax_p)
+
+    ju = jax.jacfwd(e_fn, argnums=1)(x, u)
+    jx = jax.jacfwd(e_fn, argnums=0)(x, u)
+    h = jax.hessian(c_fn, argnums=0)(x, u)
+    b = jax.jacfwd(jax.grad(c_fn, argnums=0), argnums=1)(x, u)
+    d = h.shape[0]
+    scale = jnp.trace(h) / d
+    good = jnp.isfinite(scale) & (scale > 0)
+    eye = jnp.eye(d, dtype=h.dtype)
+    h_safe = jnp.where(good, h, eye) + 1e-10 * jnp.where(good, scale, 1.0) * eye
+    dxdu = -jnp.linalg.solve(h_safe, b)
+    jtot = ju + jx @ dxdu
+    ok = good & jnp.all(jnp.isfinite(jtot))
+    return jnp.where(ok, jtot, 0.0), ok
+
+
+def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw):
+    imax_given = imax_flat is not None
+
+    @jax.jit
+    def _eval(u, clean, lights, imax_flat):
+        tree = packer.build(u)
+        res = solve(clean, lights, tree["rmap"], imax=imax_flat, mask=m,
+                    shadow_threshold=thr, **solve_kw)
+        st = res.status
+        active = _solved(st)
+        sw = ((clean.T > thr) & active[:, None]).astype(clean.dtype)  # (N, K)
+        x = jax.lax.stop_gradient(_x_of(res.normals, res.imax, imax_given))
+
+        def build(uu):
+            return packer.build(uu)["rmap"]
+
+        if imax_given:
+            jt, ok = jax.vmap(lambda xx, im, w, s: _pixel_jacobian(xx, u, build, lights, im, w, s))(
+                x, clean.T, sw, imax_flat)
+            e = jax.vmap(lambda xx, im, w, s: residuals(xx, build(u), lights, im, w, s))(
+                x, clean.T, sw, imax_flat)
+        else:
+            jt, ok = jax.vmap(lambda xx, im, w: _pixel_jacobian(xx, u, build, lights, im, w, None))(
+                x, clean.T, sw)
+            e = jax.vmap(lambda xx, im, w: residuals(xx, build(u), lights, im, w, None))(
+                x, clean.T, sw)
+        keep = ok & active
+        e = jnp.where(keep[:, None], e, 0.0)
+        jt = jnp.where(keep[:, None, None], jt, 0.0)
+        n_used = jnp.sum(sw * keep[:, None])
+        return e.ravel(), jt.reshape(-1, u.shape[0]), n_used, jnp.sum(keep), res
+
+    def evaluate(u, full=False):
+        e, jac, n_used, n_px, res = _eval(jnp.asarray(u, clean.dtype), clean, lights, imax_flat)
+        if full:
+            return np.asarray(e, float), np.asarray(jac, float), int(n_used), int(n_px), res
+        return np.asarray(e, float), np.asarray(jac, float)
+
+    return evaluate
+
+
+def _default_starts(u0, n_starts):
+    starts = [np.asarray(u0, float)]
+    for k in range(1, n_starts):
+        sign = np.where(np.arange(u0.size) % 2 == 0, 1.0, -1.0) * (1 if k % 2 else -1)
+        starts.append(u0 + 0.5 * k * sign)
+    return starts
+
+
+def joint(
+    images: ArrayLike,
+    lights: ArrayLike,
+    rmap0,
+    *,
+    imax: ArrayLike | float | None = None,
+    mask: ArrayLike | None = None,
+    fixed=None,
+    transforms: dict[str, str] | None = None,
+    n_starts: int = 2,
+    starts: list | None = None,
+    max_steps: int = 30,
+    shadow_threshold: float | None = None,
+    solve_max_steps: int | None = None,
+    inner_multistart: bool = True,
+    cond_tol: float = 1e6,
+    rel_std_tol: float = 0.25,
+    ambiguous_tol: float = 0.05,
+) -> FitResult:
+    r"""Fit a reflectance map to images of unknown geometry (bilevel; module docs).
+
+    **Arguments:**
+
+    - ``images``: ``(K, H, W)`` (or ``(K, N)``) linear intensities; ``lights``: ``(K, 3)``.
+    - ``rmap0``: the start map (its structure is kept; the paper notes that initial estimates
+      are needed, §IX).
+    - ``imax``: known $I_{\max}$ (scalar or ``(H, W)``: the normalized eq. 17, all parameters
+      absolute), or ``None`` (eq. 16, per-pixel $I_{\max}$; the first albedo is the gauge).
+    - ``mask``: boolean ``(H, W)`` pixels to use (default: all).
+    - ``fixed``, ``transforms``: as in [`calibrate`][jaxps.fit.calibrate] (``fixed`` replaces
+      the automatic gauge).
+    - ``n_starts``: outer fits from ``rmap0`` and ``n_starts − 1`` deterministic perturbations
+      of it (±0.5 in the unconstrained coordinates); or ``starts``: a list of start maps.
+      The best loss is kept; disagreeing starts with equal loss make the verdict "not unique".
+    - ``max_steps``: outer Levenberg–Marquardt iterations per start (each one solve).
+    - ``shadow_threshold``, ``solve_max_steps``: passed to [`jaxps.solve`][].
+    - ``inner_multistart``: run the solver's restart safeguard in every outer evaluation
+      (default True: with a wrong start map some pixels otherwise settle in a wrong local
+      minimum of the inner problem, which makes the outer loss rough; the outer Jacobian
+      is computed by the implicit function theorem at whichever solution is kept).
+    - ``cond_tol``, ``rel_std_tol``, ``ambiguous_tol``: verdict thresholds.
+
+    **Returns:** a [`FitResult`][jaxps.fit.FitResult] with ``.rmap``, ``.imax`` (the per-pixel
+    map of the final solve, or the given one), ``.normals`` and ``.solve_result`` (the final
+    multi-start [`jaxps.solve`][] with the fitted map) and ``.report``; ``report.extra`` holds
+    the multi-start results (``starts``), the status counts and timings.
+    """
+    t_start = time.perf_counter()
+    clean, lights, m, imax_flat, thr, shape = _prepare(images, lights, imax, mask, shadow_threshold)
+    imax_given = imax is not None
+    tree0 = {"rmap": rmap0}
+    names = Packer(tree0).leaf_names
+    gauge = "I_max given (eq. 17): all map parameters in absolute units" if imax_given else ""
+    if fixed is None:
+        fixed_list = []
+        if not imax_given:
+            g = _auto_gauge(names)
+            if g is not None:
+                fixed_list = [g]
+                gauge = (f"per-pixel I_max (eq. 16); {g} held at its start value "
+                         f"{leaf_value(tree0, g):.4g} (only ratios to it are identified)")
+    else:
+        fixed_list = fixed
+        gauge = gauge or f"per-pixel I_max (eq. 16); user-fixed: {fixed}"
+    packer = Packer(tree0, fixed=fixed_list, transforms=transforms)
+    solve_kw = {"multistart": bool(inner_multistart)}
+    if solve_max_steps is not None:
+        solve_kw["max_steps"] = int(solve_max_steps)
+    evaluate = _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw)
+
+    t0 = time.perf_counter()
+    evaluate(packer.u0)
+    t_compile = time.perf_counter() - t0
+    if starts is not None:
+        u_starts = [packer.to_u({"rmap": s}) for s in starts]
+    else:
+        u_starts = _default_starts(packer.u0, max(int(n_starts), 1))
+    runs = []
+    t0 = time.perf_counter()
+    for us in u_starts:
+        u, e, jac, hist, conv, n_eval = levenberg_marquardt(evaluate, us, max_steps=max_steps)
+        runs.append(dict(u=u, loss=float(hist[-1]), history=hist, converged=conv, n_eval=n_eval))
+    t_fit = time.perf_counter() - t0
+    best = min(range(len(runs)),
+               key=lambda i: runs[i]["loss"] if np.isfinite(runs[i]["loss"]) else np.inf)
+    u = runs[best]["u"]
+    e, jac, n_used, n_px, flat_res = evaluate(u, full=True)
+    d_px = 2 if imax_given else 3
+    used = np.abs(jac).sum(axis=1) + np.abs(e) > 0 if jac.size else np.abs(e) > 0
+    info = analyse(e[used], jac[used], packer.names, packer.values(u), packer.jacobian_diag(u),
+                   n_extra_unknowns=d_px * n_px, cond_tol=cond_tol, rel_std_tol=rel_std_tol)
+    # The observations counted are the used ones (shadowed or inactive ones are not data).
+    problems = list(info["problems"])
+    if n_used - packer.size - d_px * n_px <= 0 and not any("redundancy" in p for p in problems):
+        problems.insert(0, f"no redundancy: {n_used} observations for "
+                           f"{packer.size + d_px * n_px} unknowns (every parameter value fits)")
+    tree = packer.build(jnp.asarray(u, clean.dtype))
+    rmap = tree["rmap"]
+
+    # The solve of the last evaluation (with the restart safeguard and its ambiguity test when
+    # inner_multistart) is the final one: reshaped to the image, no second compilation.
+    t0 = time.perf_counter()
+    if inner_multistart:
+        final = jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), flat_res)
+    else:
+        final = solve(clean.reshape((clean.shape[0],) + shape), lights, rmap,
+                      imax=None if imax is None else imax, mask=m.reshape(shape),
+                      shadow_threshold=thr, **dict(solve_kw, multistart=True))
+    t_final = time.perf_counter() - t0
+    counts = final.summary()
+    n_solved = sum(v for k, v in counts.items() if k in ("CONVERGED", "AMBIGUOUS", "MAX_STEPS"))
+    amb = counts.get("AMBIGUOUS", 0) / max(n_solved, 1)
+    if amb > ambiguous_tol:
+        problems.append(
+            f"{100 * amb:.1f} % of the pixels are AMBIGUOUS with the fitted map (Theorem 6.1: "
+            "another normal and I_max explain them as well)"
+        )
+    # Multi-start check.
+    vals = [packer.values(r["u"]) for r in runs]
+    std = info["std"]
+    floor = 1e-6 * float(np.sum(clean.astype(float) ** 2)) + 1e-30
+    disagree = []
+    for i, r in enumerate(runs):
+        if i == best:
+            continue
+        lb = runs[best]["loss"]
+        same_loss = abs(r["loss"] - lb) <= 0.01 * max(r["loss"], lb) + floor
+        tol = np.maximum(3.0 * np.where(np.isfinite(std), std, 0.0),
+                         0.02 * np.maximum(np.abs(vals[best]), 0.05))
+        if same_loss and np.any(np.abs(vals[i] - vals[best]) > tol):
+            disagree.append(i)
+    if disagree:
+        problems.append(
+            f"not unique: starts {best} and {disagree[0]} reached equal losses "
+            f"({runs[best]['loss']:.4g}, {runs[disagree[0]]['loss']:.4g}) with different "
+            f"parameters ({_fmt(packer.names, vals[best])} vs "
+            f"{_fmt(packer.names, vals[disagree[0]])})"
+        )
+    params = make_params(packer, u, info["std"], info["at_bound"], tree)
+    if not runs[best]["converged"]:
+        problems.append(f"outer fit not converged in {max_steps} steps")
+    msg = ("well posed: well-conditioned outer Gauss–Newton Hessian, starts agree, few ambiguous "
+           "pixels") if not problems else "NOT well posed / not unique: " + "; ".join(problems)
+    bounds = [n for n, b in zip(packer.names, info["at_bound"]) if b]
+    if bounds:
+        msg += f". At the edge of the valid range (std not meaningful): {', '.join(bounds)}"
+    mobs = int(np.sum(used))
+    report = FitReport(
+        loss_history=runs[best]["history"],
+        params=params,
+        well_posed=not problems,
+        condition_number=info["condition_number"],
+        flat_direction=info["flat_direction"],
+        message=msg,
+        rms_residual=float(np.sqrt(np.sum(e ** 2) / max(n_used, 1))),
+        n_obs=int(n_used),
+        n_unknowns=packer.size + d_px * n_px,
+        gauge=gauge,
+        extra=dict(
+            starts=[dict(params=dict(zip(packer.names, v.tolist())), loss=r["loss"],
+                         converged=r["converged"], n_evaluations=r["n_eval"])
+                    for v, r in zip(vals, runs)],
+            best_start=best,
+            status_counts=counts,
+            ambiguous_fraction=amb,
+            n_pixels=n_px,
+            n_rows=mobs,
+            time_compile_s=t_compile,
+            time_fit_s=t_fit,
+            time_final_solve_s=t_final,
+            time_total_s=time.perf_counter() - t_start,
+        ),
+    )
+    return FitResult(rmap=rmap, imax=final.imax if imax is None else imax, report=report,
+                     normals=final.normals, solve_result=final)
+
+
+def _fmt(names, vals):
+    return ", ".join(f"{n}={v:.4g}" for n, v in zip(names, vals))
+
+
+def bilevel_loss(rmap, images, lights, *, imax=None, mask=None, shadow_threshold=None,
+                 max_steps: int | None = None):
+    r"""The joint fit's outer loss $L(\theta) = \sum_p C_p(x_p^*(\theta); \theta)$ as a
+    differentiable scalar: the normals (and per-pixel $I_{\max}$ if ``imax`` is None) are
+    solved by [`jaxps.solve`][] (``multistart=False``) inside, and ``jax.grad`` w.r.t. the
+    map, the lights, the images or ``imax`` flows through the solver's implicit function
+    theorem. Use under ``jax.grad``/``jit`` (traced inputs: one solve call for all pixels).
+
+    **Arguments:** as in [`joint`][jaxps.fit.joint]; ``shadow_threshold`` defaults to
+    $10^{-3}\max I$ (give it explicitly when the images are traced).
+    """
+    images = jnp.asarray(images)
+    k = images.shape[0]
+    flat = images.reshape(k, -1)
+    clean = jnp.where(jnp.isfinite(flat), flat, 0.0)
+    thr = shadow_threshold
+    if thr is None:
+        thr = 1e-3 * jnp.max(jax.lax.stop_gradient(clean))
+    m = None if mask is None else jnp.asarray(mask, bool).reshape(-1)
+    imax_flat = None
+    if imax is not None:
+        imax_arr = jnp.asarray(imax, clean.dtype)
+        imax_flat = jnp.broadcast_to(imax_arr, images.shape[1:]).reshape(-1)
+    kw = {} if max_steps is None else {"max_steps": int(max_steps)}
+    res = solve(clean, lights, rmap, imax=imax_flat, mask=m, multistart=False,
+                shadow_threshold=thr, **kw)
+    active = _solved(res.status)
+    sw = (clean > thr) & active[None, :]
+    pred = rmap.image(jnp.asarray(lights, clean.dtype), res.normals) * res.imax[None, :]
+    e = jnp.where(sw, pred - clean, 0.0)
+    return 0.5 * jnp.sum(e * e)

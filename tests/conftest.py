@@ -1,0 +1,54 @@
+"""Shared fixtures.
+
+The default precision stays float32 (JAX's default): nothing here changes global JAX config.
+Tests that need float64 ask for the ``x64`` fixture or the parametrized ``dtype`` fixture,
+which run the test inside ``jax.enable_x64(True)``; ``strict_promotion`` opts a test module
+into ``jax_numpy_rank_promotion="raise"`` (``pytestmark = pytest.mark.usefixtures(...)``).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+
+@pytest.fixture(params=["float32", "float64"])
+def dtype(request):
+    """Run the test in float32 (x64 off) and in float64 (x64 on); yields the dtype."""
+    if request.param == "float64":
+        with jax.enable_x64(True):
+            yield jnp.float64
+    else:
+        with jax.enable_x64(False):
+            yield jnp.float32
+
+
+@pytest.fixture
+def x64():
+    """Run the test with float64 enabled (``jax.enable_x64(True)``); yields ``jnp.float64``."""
+    with jax.enable_x64(True):
+        yield jnp.float64
+
+
+@pytest.fixture
+def strict_promotion():
+    """Make implicit rank promotion an error for the duration of the test."""
+    with jax.numpy_rank_promotion("raise"):
+        yield
+
+
+@pytest.fixture
+def getkey():
+    """A function returning a fresh, deterministic ``jax.random`` key on every call."""
+    counter = itertools.count()
+    return lambda: jax.random.key(next(counter))
+
+
+@pytest.fixture
+def rng():
+    """A seeded NumPy generator (explicit seed: reproducible test data)."""
+    return np.random.default_rng(0)
