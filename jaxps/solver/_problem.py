@@ -48,6 +48,53 @@ def model_and_jacobian(rmap, lights, g):
     return r, d
 
 
+def model_and_partials(rmap, lights, g):
+    """``(R, ∂R/∂p, ∂R/∂q)``, each ``(K,)``, by two forward-mode JVPs. (Separate JVPs
+    rather than a vmap over the tangent basis: no ``(K, 2)`` intermediate, which XLA:CPU
+    lays out badly under the pixel vmap.)"""
+
+    def f(gg):
+        return model(rmap, lights, gg)
+
+    r, dp = jax.jvp(f, (g,), (jnp.array([1.0, 0.0], g.dtype),))
+    _, dq = jax.jvp(f, (g,), (jnp.array([0.0, 1.0], g.dtype),))
+    return r, dp, dq
+
+
+def reduced_from_partials(r, dp, dq, images, sw, imax, s_min):
+    """As [`reduced_quantities`][] from the partials; returns ``(s, cost, a, b, c, g0, g1)``."""
+    rw = sw * r
+    iw = sw * images
+    dpw = sw * dp
+    dqw = sw * dq
+    if imax is None:
+        rr = jnp.sum(rw * rw)
+        ri = jnp.sum(rw * iw)
+        pos = rr > 0
+        rr_safe = jnp.where(pos, rr, 1.0)
+        s = jnp.maximum(jnp.where(pos, ri / rr_safe, s_min), s_min)
+        e = s * rw - iw
+        inv_rr = jnp.where(pos, 1.0 / rr_safe, 0.0)
+        cp = (s * jnp.sum(rw * dpw) + jnp.sum(e * dpw)) * inv_rr
+        cq = (s * jnp.sum(rw * dqw) + jnp.sum(e * dqw)) * inv_rr
+        jp = s * dpw - rw * cp
+        jq = s * dqw - rw * cq
+    else:
+        s = imax
+        e = s * rw - iw
+        jp = s * dpw
+        jq = s * dqw
+    return (
+        s,
+        0.5 * jnp.sum(e * e),
+        jnp.sum(jp * jp),
+        jnp.sum(jp * jq),
+        jnp.sum(jq * jq),
+        jnp.sum(jp * e),
+        jnp.sum(jq * e),
+    )
+
+
 def reduced_quantities(r, d, images, sw, imax, s_min):
     """Residual, cost, JᵀJ (a, b, c) and Jᵀe of the (variable-projected) problem.
 
