@@ -135,6 +135,10 @@ def main():
                     for ms in (True, False):
                         out, c, r = timed(lambda ms=ms: jaxps.solve(images, lights, rmap, multistart=ms), ARGS.repeats)
                         add("jaxps" + ("" if ms else " (1 start)"), npx, c, r, accuracy(out.normals, out.imax, n_true, imax_true))
+                        if ms:
+                            # Accuracy on exactly the pixels the slow baselines solve.
+                            acc_sub = accuracy(out.normals[sub], out.imax[sub], n_true[sub], imax_true[sub])
+                            rows.append((label, "jaxps, baseline subset", sub.size, float("nan"), float("nan"), float("nan"), *acc_sub))
                 if "lambertian" not in ARGS.skip:
                     out, c, r = timed(lambda: jaxps.lambertian_ls(images, lights), ARGS.repeats)
                     add("lambertian LS", npx, c, r, accuracy(out.normals, out.albedo, n_true, imax_true))
@@ -215,7 +219,7 @@ def main():
     # Ratios of jaxps to each baseline, per case.
     cases = sorted({r[0] for r in rows}, key=[r[0] for r in rows].index)
     for case in cases:
-        rates = {r[1]: r[5] for r in rows if r[0] == case}
+        rates = {r[1]: r[5] for r in rows if r[0] == case and np.isfinite(r[5])}
         if "jaxps" not in rates:
             continue
         parts = [f"{m}: {rates['jaxps'] / v:.3g}x" for m, v in rates.items() if m != "jaxps"]
