@@ -39,11 +39,9 @@ class LambertianResult(NamedTuple):
     """True where at least 3 lights were used and the system was well conditioned."""
 
 
-def solve3x3_sym(m: Float[Array, "*B 3 3"], b: Float[Array, "*B 3"], rcond: float = 1e-6):
-    """Solve symmetric 3×3 systems by the adjugate; returns ``(x, well_conditioned)``.
-
-    ``well_conditioned`` is ``|det| > rcond · (trace/3)^3``.
-    """
+def adjugate3_sym(m: Float[Array, "*B 3 3"]):
+    """Cofactors ``(c00, c01, c02, c11, c12, c22)`` and determinant of symmetric 3×3
+    matrices, in closed form (batched LAPACK is slow for such tiny systems)."""
     a, bb, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
     d, e, f = m[..., 1, 1], m[..., 1, 2], m[..., 2, 2]
     c00 = d * f - e * e
@@ -53,7 +51,16 @@ def solve3x3_sym(m: Float[Array, "*B 3 3"], b: Float[Array, "*B 3"], rcond: floa
     c12 = bb * c - a * e
     c22 = a * d - bb * bb
     det = a * c00 + bb * c01 + c * c02
-    scale = (a + d + f) / 3.0
+    return (c00, c01, c02, c11, c12, c22), det
+
+
+def solve3x3_sym(m: Float[Array, "*B 3 3"], b: Float[Array, "*B 3"], rcond: float = 1e-6):
+    """Solve symmetric 3×3 systems by the adjugate; returns ``(x, well_conditioned)``.
+
+    ``well_conditioned`` is ``|det| > rcond · (trace/3)^3``.
+    """
+    (c00, c01, c02, c11, c12, c22), det = adjugate3_sym(m)
+    scale = (m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]) / 3.0
     good = jnp.abs(det) > rcond * scale**3
     inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
     x0 = (c00 * b[..., 0] + c01 * b[..., 1] + c02 * b[..., 2]) * inv_det

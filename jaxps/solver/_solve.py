@@ -48,7 +48,7 @@ from ..reflectance import AbstractReflectanceMap
 from ._backends import jaxopt_solve, optimistix_solve
 from ._fused import fused_lm
 from ._implicit import implicit_solution
-from ._lambertian import solve3x3_sym
+from ._lambertian import adjugate3_sym, solve3x3_sym
 from ._problem import model, model_and_jacobian, normal_of
 from ._status import Status, status_counts
 
@@ -201,15 +201,7 @@ def _sym_inverse_det(m):
         inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
         inv = jnp.stack([jnp.stack([c, -b], -1), jnp.stack([-b, a], -1)], -2) * inv_det[:, None, None]
         return inv, det
-    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
-    e, f, i = m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
-    c00 = e * i - f * f
-    c01 = c * f - b * i
-    c02 = b * f - c * e
-    c11 = a * i - c * c
-    c12 = b * c - a * f
-    c22 = a * e - b * b
-    det = a * c00 + b * c01 + c * c02
+    (c00, c01, c02, c11, c12, c22), det = adjugate3_sym(m)
     good = det > tiny
     inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
     inv = jnp.stack(
