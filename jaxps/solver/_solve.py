@@ -326,9 +326,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g, opts, n_iter)
 
     # Differentiable re-attachment of the solution (implicit function theorem).
-    x = g if imax is None else g
-    if imax is None:
-        x = jnp.concatenate([g, s[:, None]], axis=1)
+    x = jnp.concatenate([g, s[:, None]], axis=1) if imax is None else g
     x = implicit_solution((rmap, lights, images, imax), jax.lax.stop_gradient(x), sw)
     g = x[:, :2]
     s = x[:, 2] if imax is None else imax
@@ -584,8 +582,12 @@ def solve(
         is_concrete(x) for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images, imax), eqx.is_array))
     )
     npx = clean.shape[0]
+    # The fused backend's iteration counts are traced arguments (one compilation for any
+    # count); everything else in the options is static.
+    n_steps = jnp.int32(opts["max_steps"])
+    core_opts = dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps))
     if traced or npx == 0:
-        out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, jnp.int32(opts['max_steps']), dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps)))
+        out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, n_steps, core_opts)
         return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
 
     # Concrete inputs: solve only the active pixels, in fixed-size chunks (one compilation).
@@ -607,18 +609,15 @@ def solve(
         pad = n_chunks * csize - n_act
         idx_p = np.concatenate([idx, np.full(pad, idx[0] if n_act else 0)])
         act_p = np.concatenate([np.ones(n_act, bool), np.zeros(pad, bool)])
-        clean_np = clean
-        n_steps = jnp.int32(opts["max_steps"])
-        # The fused backend's iteration count is traced: drop it from the static options.
-        opts_c = dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps))
         pieces = []
         for c in range(n_chunks):
             sl = idx_p[c * csize:(c + 1) * csize]
-            args = [clean_np[sl], sw[sl], None if imax_flat is None else imax_flat[sl], jnp.asarray(act_p[c * csize:(c + 1) * csize])]
+            args = [clean[sl], sw[sl], None if imax_flat is None else imax_flat[sl], jnp.asarray(act_p[c * csize:(c + 1) * csize])]
             if sharding is not None:
                 args = [None if a is None else jax.device_put(a, sharding) for a in args]
-            pieces.append(_solve_core_jit(rmap, lights, args[0], args[1], args[2], args[3], n_steps, opts_c))
+            pieces.append(_solve_core_jit(rmap, lights, *args, n_steps, core_opts))
             if progress is not None:
+                jax.block_until_ready(pieces[-1]["status"])  # report work done, not dispatched
                 progress(min((c + 1) * csize, n_act), n_act)
         for key in pieces[0]:
             results[key] = jnp.concatenate([p[key] for p in pieces], axis=0)[:n_act]
