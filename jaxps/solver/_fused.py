@@ -11,18 +11,27 @@ code for every pixel:
 2. the step is limited to ``max_rotation`` radians of normal rotation, using
    $\lVert\partial n/\partial g\rVert \le 1/\sqrt{1+\lVert g\rVert^2}$ — plain Gauss–Newton
    diverges near the specular ring;
-3. the trial point is evaluated (model, Jacobian by two JVPs, variable projection of $s$,
-   see [`jaxps.solver._problem`]);
+3. the trial point is evaluated (model and its two partials by forward-mode JVPs with
+   respect to the normal, variable projection of $s$, see [`jaxps.solver._problem`]);
 4. accept/reject with ``where``: accepted steps shrink $\lambda$ (×0.3), rejected ones grow
    it (×5).
 
 A pixel is *converged* once an accepted step moves the normal by less than ``xtol`` radians
-(or its cost is below the float floor); converged pixels are frozen.
+(or its cost is below the float floor, or, near Gauss–Newton, its relative cost decrease is
+below ``ftol``); converged pixels are frozen.
 
-The per-pixel code is written for one pixel and vmapped; the 3-vector dot products of the
-maps are written elementwise ([`jaxps.geometry.dot3`][]) so that XLA fuses them, and the
-float32 Torrance–Sparrow lobe avoids XLA:CPU's slow ``acos`` (see
-[`jaxps.reflectance.arccos_squared`][]). The state per pixel is 11 numbers.
+**Layout, for XLA:CPU.** XLA:CPU emits one loop per output of a fusion and recomputes every
+shared sub-expression in each of them (``optimization_barrier`` does not stop it). So:
+
+- the state is a struct of ``(N,)`` arrays and the K lights are unrolled in Python, so that
+  everything is elementwise over the pixels (no ``(N, K)`` reductions);
+- the per-light model values and partials are *materialised* once
+  ([`materialize`][jaxps.solver._fused.materialize]); then $s$ and the projection
+  coefficients $c = (s R^\top D + e^\top D)/R^\top R$ (from the sums $RR, RI, RD, ID$) are
+  materialised, and the residuals $e_l = sR_l - I_l$ and Jacobian rows
+  $J_l = sD_l - R_l c^\top$ are formed explicitly (not from expanded sums, which lose
+  float32 precision) for $C$, $J^\top J$ and $J^\top e$;
+- the trial point and its cost are materialised before the accept/reject update.
 """
 
 from __future__ import annotations
@@ -32,24 +41,104 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._problem import model_and_jacobian, reduced_quantities
-
 
 class LMState(NamedTuple):
-    g: jax.Array  # (N, 2)
-    s: jax.Array  # (N,)
+    p: jax.Array  # (N,) gradient p
+    q: jax.Array  # (N,) gradient q
+    s: jax.Array  # (N,) I_max
     cost: jax.Array  # (N,)
-    jtj: jax.Array  # (N, 3)
-    jtr: jax.Array  # (N, 2)
+    a: jax.Array  # (N,) JᵀJ[0, 0]
+    b: jax.Array  # (N,) JᵀJ[0, 1]
+    c: jax.Array  # (N,) JᵀJ[1, 1]
+    g0: jax.Array  # (N,) Jᵀe[0]
+    g1: jax.Array  # (N,) Jᵀe[1]
     lam: jax.Array  # (N,)
     done: jax.Array  # (N,) bool
     iters: jax.Array  # (N,) int32
 
+    @property
+    def g(self):
+        return jnp.stack([self.p, self.q], axis=1)
 
-def _evaluate(rmap, lights, g, images, sw, imax, s_min):
-    r, d = model_and_jacobian(rmap, lights, g)
-    s, cost, (a, b, c), gvec = reduced_quantities(r, d, images, sw, imax, s_min)
-    return s, cost, jnp.stack([a, b, c]), gvec
+
+def materialize(tree):
+    """Force XLA:CPU to compute the floating leaves of ``tree`` once and store them.
+
+    A conditional boundary stops XLA from fusing (and so recomputing) the producer into
+    every consumer. Both branches return the same values (``-(-v)`` keeps the simplifier
+    from merging them), so the data-dependent predicate does not affect the result.
+    """
+    leaves = jax.tree_util.tree_leaves(tree)
+    pred = leaves[0].reshape(-1)[0] > -jnp.inf
+    return jax.lax.cond(pred, lambda t: t, lambda t: jax.tree_util.tree_map(lambda v: -(-v), t), tree)
+
+
+def _normal_and_tangents(p, q):
+    """Unit normal n(p, q) and ∂n/∂p, ∂n/∂q, each ``(N, 3)``."""
+    w2 = 1.0 + p * p + q * q
+    inv = jax.lax.rsqrt(w2)
+    inv3 = inv / w2
+    n = jnp.stack([-p * inv, -q * inv, inv], axis=-1)
+    dndp = jnp.stack([-(1.0 + q * q) * inv3, p * q * inv3, -p * inv3], axis=-1)
+    dndq = jnp.stack([p * q * inv3, -(1.0 + p * p) * inv3, -q * inv3], axis=-1)
+    return n, dndp, dndq
+
+
+def evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min):
+    """``(s, cost, a, b, c, g0, g1)``, each ``(N,)``, at gradients ``(p, q)``.
+
+    ``images_t, sw_t (K, N)``; ``imax (N,)`` or ``None`` (eq. 16, variable projection).
+    """
+    n, dndp, dndq = _normal_and_tangents(p, q)
+    k = lights.shape[0]
+    rs, dps, dqs = [], [], []
+    for l in range(k):
+        light = lights[l]
+
+        def f(nv, light=light):
+            return rmap(light, nv)
+
+        def one(nv, tp, tq, f=f):
+            r, dp = jax.jvp(f, (nv,), (tp,))
+            _, dq = jax.jvp(f, (nv,), (tq,))
+            return r, dp, dq
+
+        r, dp, dq = jax.vmap(one)(n, dndp, dndq)
+        rs.append(r)
+        dps.append(dp)
+        dqs.append(dq)
+    rs, dps, dqs = materialize((rs, dps, dqs))
+    w = [sw_t[l] for l in range(k)]
+    wi = [w[l] * images_t[l] for l in range(k)]
+    rw = [w[l] * rs[l] for l in range(k)]
+    dpw = [w[l] * dps[l] for l in range(k)]
+    dqw = [w[l] * dqs[l] for l in range(k)]
+
+    def ssum(xs, ys):
+        return sum(x * y for x, y in zip(xs, ys))
+
+    rdp, rdq = ssum(rw, dpw), ssum(rw, dqw)
+    if imax is None:
+        rr, ri = ssum(rw, rw), ssum(rw, wi)
+        pos = rr > 0
+        inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
+        s = jnp.maximum(jnp.where(pos, ri * inv_rr, s_min), s_min)
+        # c = (s Rᵀ D + eᵀ D)/RᵀR with eᵀD = s RᵀD − IᵀD.
+        cp = (2.0 * s * rdp - ssum(wi, dpw)) * inv_rr
+        cq = (2.0 * s * rdq - ssum(wi, dqw)) * inv_rr
+        s, cp, cq = materialize((s, cp, cq))
+        jp = [s * d - r * cp for r, d in zip(rw, dpw)]
+        jq = [s * d - r * cq for r, d in zip(rw, dqw)]
+    else:
+        s = imax
+        jp = [s * d for d in dpw]
+        jq = [s * d for d in dqw]
+    # Explicit residuals and Jacobian rows (not expanded sums): float32 precision.
+    e = [s * r - i for r, i in zip(rw, wi)]
+    cost = 0.5 * ssum(e, e)
+    a, b, c = ssum(jp, jp), ssum(jp, jq), ssum(jq, jq)
+    g0, g1 = ssum(jp, e), ssum(jq, e)
+    return s, cost, a, b, c, g0, g1
 
 
 def fused_lm(
@@ -60,7 +149,7 @@ def fused_lm(
     imax,
     g0,
     *,
-    n_iter: int,
+    n_iter,
     max_rotation: float = 0.2,
     xtol: float = 1e-6,
     ftol: float | None = None,
@@ -69,7 +158,8 @@ def fused_lm(
     """Run ``n_iter`` LM iterations on all pixels.
 
     **Arguments:** ``images (N, K)``, ``sw (N, K)`` square-root weights, ``imax (N,)`` or
-    ``None`` (eq. 16), ``g0 (N, 2)`` starting gradients. Returns the final [`LMState`][].
+    ``None`` (eq. 16), ``g0 (N, 2)`` starting gradients; ``n_iter`` may be traced. Returns
+    the final [`LMState`][] (a struct of ``(N,)`` arrays).
     """
     dtype = images.dtype
     s_min = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
@@ -77,47 +167,41 @@ def fused_lm(
     cost_floor = jnp.asarray(jnp.finfo(dtype).eps, dtype) ** 2
     if ftol is None:
         ftol = 1e-10 if dtype == jnp.float64 else 1e-5
+    images_t = images.T
+    sw_t = sw.T
 
-    if imax is None:
-        ev = jax.vmap(lambda g, im, w: _evaluate(rmap, lights, g, im, w, None, s_min))
+    def ev(p, q):
+        return evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min)
 
-        def evaluate(g):
-            return ev(g, images, sw)
-    else:
-        ev = jax.vmap(lambda g, im, w, m: _evaluate(rmap, lights, g, im, w, m, s_min))
-
-        def evaluate(g):
-            return ev(g, images, sw, imax)
-
-    s, cost, jtj, jtr = evaluate(g0)
+    p0, q0 = g0[:, 0], g0[:, 1]
+    s, cost, a, b, c, gr0, gr1 = ev(p0, q0)
     n = g0.shape[0]
     scale = jnp.sum(images * images * sw * sw, axis=1) + tiny
     state = LMState(
-        g0, s, cost, jtj, jtr,
+        p0, q0, s, cost, a, b, c, gr0, gr1,
         jnp.full((n,), lam0, dtype),
         cost <= cost_floor * scale,
         jnp.zeros((n,), jnp.int32),
     )
 
     def body(it, st: LMState) -> LMState:
-        a, b, c = st.jtj[:, 0], st.jtj[:, 1], st.jtj[:, 2]
-        damp = st.lam * 0.5 * (a + c) + tiny
-        a_d = a + damp
-        c_d = c + damp
-        det = a_d * c_d - b * b
+        damp = st.lam * 0.5 * (st.a + st.c) + tiny
+        a_d = st.a + damp
+        c_d = st.c + damp
+        det = a_d * c_d - st.b * st.b
         det = jnp.where(det > 0, det, tiny)
-        gr0, gr1 = st.jtr[:, 0], st.jtr[:, 1]
-        d0 = -(c_d * gr0 - b * gr1) / det
-        d1 = -(a_d * gr1 - b * gr0) / det
-        gnorm2 = jnp.sum(st.g * st.g, axis=1)
-        metric = jax.lax.rsqrt(1.0 + gnorm2)  # bound on |dn/dg|
+        d0 = -(c_d * st.g0 - st.b * st.g1) / det
+        d1 = -(a_d * st.g1 - st.b * st.g0) / det
+        metric = jax.lax.rsqrt(1.0 + st.p * st.p + st.q * st.q)  # bound on |dn/dg|
         rot = jnp.sqrt(d0 * d0 + d1 * d1) * metric
         shrink = jnp.minimum(1.0, max_rotation / jnp.maximum(rot, tiny))
-        g_t = st.g + jnp.stack([d0 * shrink, d1 * shrink], axis=1)
-        s_t, cost_t, jtj_t, jtr_t = evaluate(g_t)
-        ok_t = jnp.isfinite(cost_t) & jnp.all(jnp.isfinite(jtj_t), axis=1)
+        step = rot * shrink
+        p_t, q_t = materialize((st.p + d0 * shrink, st.q + d1 * shrink))
+        s_t, cost_t, a_t, b_t, c_t, g0_t, g1_t = ev(p_t, q_t)
+        cost_t = materialize(cost_t)
+        ok_t = jnp.isfinite(cost_t) & jnp.isfinite(a_t) & jnp.isfinite(c_t)
         accept = ok_t & (cost_t < st.cost) & ~st.done
-        small = (rot * shrink) <= xtol
+        small = step <= xtol
         # Converged: an accepted step below xtol, a cost at the float floor, or (near
         # Gauss-Newton, lam < 1) a relative cost decrease below ftol.
         tiny_gain = (st.cost - cost_t) <= ftol * st.cost
@@ -125,13 +209,20 @@ def fused_lm(
         # A rejected step already below xtol: the cost is at its float floor, converged.
         newly_done = newly_done | (~accept & small & ~st.done)
         lam = jnp.where(accept, jnp.maximum(st.lam * 0.3, 1e-9), jnp.minimum(st.lam * 5.0, 1e9))
-        sel = accept[:, None]
+
+        def pick(new, old):
+            return jnp.where(accept, new, old)
+
         return LMState(
-            jnp.where(sel, g_t, st.g),
-            jnp.where(accept, s_t, st.s),
-            jnp.where(accept, cost_t, st.cost),
-            jnp.where(sel, jtj_t, st.jtj),
-            jnp.where(sel, jtr_t, st.jtr),
+            pick(p_t, st.p),
+            pick(q_t, st.q),
+            pick(s_t, st.s),
+            pick(cost_t, st.cost),
+            pick(a_t, st.a),
+            pick(b_t, st.b),
+            pick(c_t, st.c),
+            pick(g0_t, st.g0),
+            pick(g1_t, st.g1),
             jnp.where(st.done, st.lam, lam),
             st.done | newly_done,
             jnp.where(st.done, st.iters, it + 1).astype(jnp.int32),
