@@ -26,19 +26,12 @@ def load_response(path: str | os.PathLike) -> np.ndarray:
     The file holds ``n`` samples (one column: one curve for all channels) or ``n`` rows of
     ``C`` columns (one curve per channel). **Returns** ``(n,)`` or ``(C, n)``.
     """
+    from ._images import _read_npy
     from ._lights import read_table
 
     path = Path(path)
     if path.suffix.lower() == ".npy":
-        try:
-            r = np.load(path, allow_pickle=False)
-        except FileNotFoundError:
-            raise DataError(path, "file not found", "check the path") from None
-        except (OSError, ValueError, EOFError) as e:
-            raise DataError(
-                path, f"cannot read .npy file ({e})", "save it with numpy.save"
-            ) from None
-        r = np.asarray(r, dtype=np.float64)
+        r = np.asarray(_read_npy(path), dtype=np.float64)
     else:
         t = read_table(path, delimiter="," if path.suffix.lower() == ".csv" else None)
         r = t[:, 0] if t.shape[1] == 1 else t.T
