@@ -140,6 +140,20 @@ def test_arccos_squared_float32_finite():
     np.testing.assert_allclose(g[4], -2.0, rtol=1e-6)
 
 
+def test_arccos_squared_float32_matches_float64():
+    # The float32 path (polynomial, hand-written derivative) against the exact formula.
+    x = jnp.linspace(-0.9999, 0.9999, 20001, dtype=jnp.float32)
+    f, g = _arccos2_and_slope(x)
+    xn = np.asarray(x, np.float64)
+    ref = np.arccos(xn) ** 2
+    np.testing.assert_allclose(f, ref, rtol=2e-6, atol=2e-6)
+    np.testing.assert_allclose(g, -2.0 * np.arccos(xn) / np.sqrt(1.0 - xn**2), rtol=1e-5)
+    # The derivative rule is itself differentiable (Hessians through the solver).
+    h = jax.vmap(jax.grad(jax.grad(rf.arccos_squared)))(x[::100])
+    href = (2.0 / (1.0 - xn[::100] ** 2)) * (1.0 - xn[::100] * np.arccos(xn[::100]) / np.sqrt(1.0 - xn[::100] ** 2))
+    np.testing.assert_allclose(h, href, rtol=2e-3)
+
+
 def test_profiles_match_their_formulas(x64):
     x = jnp.linspace(0.0, 1.0, 101)
     xn = np.asarray(x)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
@@ -21,17 +22,39 @@ _H_COEFFS = (
 )
 
 
+def _h_and_slope(u: Array) -> tuple[Array, Array]:
+    """$P(u)$ and $P'(u)$ by Horner's rule (the degree-8 fit of $h$)."""
+    h = jnp.asarray(_H_COEFFS[-1], u.dtype)
+    dh = jnp.zeros_like(u)
+    for c in _H_COEFFS[-2::-1]:
+        dh = dh * u + h
+        h = h * u + c
+    return h, dh
+
+
+@jax.custom_jvp
 def _arccos_squared_f32(x: Array) -> Array:
+    return _arccos_squared_f32_jvp((x,), (jnp.zeros_like(x),))[0]
+
+
+@_arccos_squared_f32.defjvp
+def _arccos_squared_f32_jvp(primals, tangents):
+    # A hand-written derivative: differentiating the x < 0 branch automatically puts a
+    # division by sqrt(u) on every element (both branches of the select are evaluated),
+    # which doubled the cost of a solver iteration.
+    (x,), (dx,) = primals, tangents
     neg = x < 0
     # u = (1 - |x|)/2 in [0, 1/2]; slightly negative just above x = 1, where the polynomial
     # continues the function analytically (value and slope continuous through x = 1).
     u = jnp.maximum(0.5 * (1.0 - jnp.abs(x)), -1e-3)
-    h = jnp.asarray(_H_COEFFS[-1], x.dtype)
-    for c in _H_COEFFS[-2::-1]:
-        h = h * u + c
+    h, dh = _h_and_slope(u)
     pos_sq = 4.0 * u * h * h  # arccos(|x|)^2 for x >= 0
-    a = 2.0 * jnp.sqrt(jnp.where(neg, jnp.maximum(u, 1e-30), 1.0)) * h  # arccos(|x|), x < 0
-    return jnp.where(neg, (jnp.pi - a) ** 2, pos_sq)
+    pos_slope = -2.0 * (h * h + 2.0 * u * h * dh)  # d/dx (4 u h^2), du/dx = -1/2
+    a = 2.0 * jnp.sqrt(jnp.maximum(u, 0.0)) * h  # arccos(|x|) = arccos(-x) for x < 0
+    # x < 0: arccos(x) = pi - a and d arccos(x)/dx = -1/sqrt(1 - x^2), 1 - x^2 = 4u(1 - u).
+    neg_slope = -2.0 * (jnp.pi - a) * jax.lax.rsqrt(jnp.maximum(4.0 * u * (1.0 - u), 1e-30))
+    value = jnp.where(neg, (jnp.pi - a) ** 2, pos_sq)
+    return value, jnp.where(neg, neg_slope, pos_slope) * dx
 
 
 def arccos_squared(x: ArrayLike) -> Array:
@@ -52,8 +75,10 @@ def arccos_squared(x: ArrayLike) -> Array:
     In float32 (and narrower) a branch-free polynomial is used instead, because XLA:CPU
     lowers ``arcsin``/``arccos`` to ``atan2`` (~30× an ``exp``): for $x \ge 0$,
     $4u\,P(u)^2$ with $P$ a degree-8 fit of $h$ on $[0, 1/2]$ (relative error < 7e-9), and
-    for $x < 0$, $(\pi - 2\sqrt{u'}P(u'))^2$ with $u' = (1 + x)/2$. It agrees with the
-    float64 path to float32 rounding (tested in tests/test_solver.py).
+    for $x < 0$, $(\pi - 2\sqrt{u'}P(u'))^2$ with $u' = (1 + x)/2$, with a hand-written
+    derivative ($-2\arccos(x)/\sqrt{1-x^2}$, the $x \ge 0$ branch by Horner's rule on
+    $P$ and $P'$) so that no division is evaluated. It agrees with the float64 path to
+    float32 rounding, values and slopes (tested in tests/test_solver.py).
     """
     x = jnp.asarray(x)
     if x.dtype in (jnp.float32, jnp.float16, jnp.bfloat16):

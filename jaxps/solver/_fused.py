@@ -6,14 +6,16 @@ slowest one converges, and the tiny per-pixel linear algebra of library solvers 
 batched LAPACK calls (PERFORMANCE-NOTES). Here every iteration is the same straight-line
 code for every pixel:
 
-1. damped 2×2 system $(J^\top J + \lambda\,\bar d\, I)\,\delta = -J^\top e$ solved in closed
+1. the model, its two partials (forward-mode JVPs with respect to the normal) and the
+   variable projection of $s$ are evaluated at the current point, giving the cost,
+   $J^\top J$ and $J^\top e$ of the reduced problem (see [`jaxps.solver._problem`]);
+2. damped 2×2 system $(J^\top J + \lambda\,\bar d\, I)\,\delta = -J^\top e$ solved in closed
    form ($\bar d$ = mean diagonal of $J^\top J$, Marquardt's scaling made isotropic);
-2. the step is limited to ``max_rotation`` radians of normal rotation, using
+3. the step is limited to ``max_rotation`` radians of normal rotation, using
    $\lVert\partial n/\partial g\rVert \le 1/\sqrt{1+\lVert g\rVert^2}$ — plain Gauss–Newton
    diverges near the specular ring;
-3. the trial point is evaluated (model and its two partials by forward-mode JVPs with
-   respect to the normal, variable projection of $s$, see [`jaxps.solver._problem`]);
-4. accept/reject with ``where``: accepted steps shrink $\lambda$ (×0.3), rejected ones grow
+4. only the cost is evaluated at the trial point (model values, no partials);
+5. accept/reject with ``where``: accepted steps shrink $\lambda$ (×0.3), rejected ones grow
    it (×5).
 
 A pixel is *converged* once an accepted step moves the normal by less than ``xtol`` radians
@@ -31,7 +33,10 @@ shared sub-expression in each of them (``optimization_barrier`` does not stop it
   materialised, and the residuals $e_l = sR_l - I_l$ and Jacobian rows
   $J_l = sD_l - R_l c^\top$ are formed explicitly (not from expanded sums, which lose
   float32 precision) for $C$, $J^\top J$ and $J^\top e$;
-- the trial point and its cost are materialised before the accept/reject update.
+- the trial point and its cost are materialised before the accept/reject update, and the
+  carried state is just $(p, q, \lambda)$, the converged flag and the iteration count
+  (carrying $J^\top J$ of the accepted point instead made every one of a dozen loop
+  outputs recompute its share of the evaluation: 2.3× slower per iteration).
 """
 
 from __future__ import annotations
@@ -43,18 +48,15 @@ import jax.numpy as jnp
 
 
 class LMState(NamedTuple):
-    p: jax.Array  # (N,) gradient p
-    q: jax.Array  # (N,) gradient q
-    s: jax.Array  # (N,) I_max
-    cost: jax.Array  # (N,)
-    a: jax.Array  # (N,) JᵀJ[0, 0]
-    b: jax.Array  # (N,) JᵀJ[0, 1]
-    c: jax.Array  # (N,) JᵀJ[1, 1]
-    g0: jax.Array  # (N,) Jᵀe[0]
-    g1: jax.Array  # (N,) Jᵀe[1]
-    lam: jax.Array  # (N,)
-    done: jax.Array  # (N,) bool
-    iters: jax.Array  # (N,) int32
+    """The result of [`fused_lm`][]: a struct of ``(N,)`` arrays."""
+
+    p: jax.Array  # gradient p
+    q: jax.Array  # gradient q
+    s: jax.Array  # I_max (the variable-projection optimum, or the given imax)
+    cost: jax.Array  # ½‖e‖²
+    lam: jax.Array  # damping
+    done: jax.Array  # bool: converged
+    iters: jax.Array  # int32: iterations taken
 
     @property
     def g(self):
@@ -62,15 +64,24 @@ class LMState(NamedTuple):
 
 
 def materialize(tree):
-    """Force XLA:CPU to compute the floating leaves of ``tree`` once and store them.
+    """Force XLA:CPU to compute the floating array leaves of ``tree`` once and store them
+    (other leaves pass through).
 
     A conditional boundary stops XLA from fusing (and so recomputing) the producer into
     every consumer. Both branches return the same values (``-(-v)`` keeps the simplifier
     from merging them), so the data-dependent predicate does not affect the result.
+    Must be applied outside ``vmap`` (under ``vmap`` the conditional becomes a select).
     """
-    leaves = jax.tree_util.tree_leaves(tree)
-    pred = leaves[0].reshape(-1)[0] > -jnp.inf
-    return jax.lax.cond(pred, lambda t: t, lambda t: jax.tree_util.tree_map(lambda v: -(-v), t), tree)
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    sel = [i for i, v in enumerate(leaves) if jnp.ndim(v) >= 1 and jnp.issubdtype(jnp.result_type(v), jnp.floating)]
+    if not sel:
+        return tree
+    vals = [leaves[i] for i in sel]
+    pred = vals[0].reshape(-1)[0] > -jnp.inf
+    vals = jax.lax.cond(pred, lambda t: t, lambda t: [-(-v) for v in t], vals)
+    for i, v in zip(sel, vals):
+        leaves[i] = v
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def _normal_and_tangents(p, q):
@@ -84,8 +95,35 @@ def _normal_and_tangents(p, q):
     return n, dndp, dndq
 
 
+def _projection(rw, wi, imax, s_min):
+    r"""Variable projection: $s = \max(R^\top I / R^\top R, s_{min})$ from weighted model
+    values and images (lists of ``(N,)``), with ``1/RᵀR`` (0 where RᵀR = 0)."""
+    rr = sum(x * x for x in rw)
+    pos = rr > 0
+    inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
+    if imax is not None:
+        return imax, inv_rr
+    ri = sum(x * y for x, y in zip(rw, wi))
+    return jnp.maximum(jnp.where(pos, ri * inv_rr, s_min), s_min), inv_rr
+
+
+def evaluate_cost(rmap, lights, p, q, images_t, sw_t, imax, s_min):
+    """``(s, cost)``, each ``(N,)``, at gradients ``(p, q)`` (model values only)."""
+    inv = jax.lax.rsqrt(1.0 + p * p + q * q)
+    n = jnp.stack([-p * inv, -q * inv, inv], axis=-1)
+    k = lights.shape[0]
+    rs = materialize([jax.vmap(lambda nv, light=lights[l]: rmap(light, nv))(n) for l in range(k)])
+    rw = [sw_t[l] * rs[l] for l in range(k)]
+    wi = [sw_t[l] * images_t[l] for l in range(k)]
+    s, _ = _projection(rw, wi, imax, s_min)
+    s = materialize(s)
+    e = [s * r - i for r, i in zip(rw, wi)]  # explicit residuals: float32 precision
+    return s, 0.5 * sum(x * x for x in e)
+
+
 def evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min):
-    """``(s, cost, a, b, c, g0, g1)``, each ``(N,)``, at gradients ``(p, q)``.
+    r"""``(s, cost, a, b, c, g0, g1)``, each ``(N,)``, at gradients ``(p, q)``: the cost,
+    $J^\top J = [[a, b], [b, c]]$ and $J^\top e = (g_0, g_1)$ of the reduced problem.
 
     ``images_t, sw_t (K, N)``; ``imax (N,)`` or ``None`` (eq. 16, variable projection).
     """
@@ -93,20 +131,18 @@ def evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min):
     k = lights.shape[0]
     rs, dps, dqs = [], [], []
     for l in range(k):
-        light = lights[l]
 
-        def f(nv, light=light):
-            return rmap(light, nv)
+        def f(nb, light=lights[l]):
+            return jax.vmap(lambda nv: rmap(light, nv))(nb)
 
-        def one(nv, tp, tq, f=f):
-            r, dp = jax.jvp(f, (nv,), (tp,))
-            _, dq = jax.jvp(f, (nv,), (tq,))
-            return r, dp, dq
-
-        r, dp, dq = jax.vmap(one)(n, dndp, dndq)
+        # Linearise once and store the linearisation's residuals (the lobes' values and
+        # slopes): evaluating the two JVPs directly made each of r, ∂r/∂p and ∂r/∂q its own
+        # loop, each recomputing the map's polynomial/branch code (2x the work).
+        r, lin = jax.linearize(f, n)
+        lin = materialize(lin)
         rs.append(r)
-        dps.append(dp)
-        dqs.append(dq)
+        dps.append(lin(dndp))
+        dqs.append(lin(dndq))
     rs, dps, dqs = materialize((rs, dps, dqs))
     w = [sw_t[l] for l in range(k)]
     wi = [w[l] * images_t[l] for l in range(k)]
@@ -117,12 +153,9 @@ def evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min):
     def ssum(xs, ys):
         return sum(x * y for x, y in zip(xs, ys))
 
-    rdp, rdq = ssum(rw, dpw), ssum(rw, dqw)
     if imax is None:
-        rr, ri = ssum(rw, rw), ssum(rw, wi)
-        pos = rr > 0
-        inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
-        s = jnp.maximum(jnp.where(pos, ri * inv_rr, s_min), s_min)
+        rdp, rdq = ssum(rw, dpw), ssum(rw, dqw)
+        s, inv_rr = _projection(rw, wi, None, s_min)
         # c = (s Rᵀ D + eᵀ D)/RᵀR with eᵀD = s RᵀD − IᵀD.
         cp = (2.0 * s * rdp - ssum(wi, dpw)) * inv_rr
         cq = (2.0 * s * rdq - ssum(wi, dqw)) * inv_rr
@@ -152,14 +185,18 @@ def fused_lm(
     n_iter,
     max_rotation: float = 0.2,
     xtol: float = 1e-6,
+    stol: float = 5e-2,
     ftol: float | None = None,
     lam0: float = 1e-3,
+    stop_at=None,
 ) -> LMState:
     """Run ``n_iter`` LM iterations on all pixels.
 
     **Arguments:** ``images (N, K)``, ``sw (N, K)`` square-root weights, ``imax (N,)`` or
-    ``None`` (eq. 16), ``g0 (N, 2)`` starting gradients; ``n_iter`` may be traced. Returns
-    the final [`LMState`][] (a struct of ``(N,)`` arrays).
+    ``None`` (eq. 16), ``g0 (N, 2)`` starting gradients; ``n_iter`` may be traced. With
+    ``stop_at`` (an int, may be traced) the loop ends as soon as at most that many pixels
+    are unconverged (0: when all have converged). ``xtol`` (radians) and ``stol`` (standard
+    deviations of the normal) bound a negligible step. Returns the final [`LMState`][].
     """
     dtype = images.dtype
     s_min = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
@@ -167,65 +204,74 @@ def fused_lm(
     cost_floor = jnp.asarray(jnp.finfo(dtype).eps, dtype) ** 2
     if ftol is None:
         ftol = 1e-10 if dtype == jnp.float64 else 1e-5
-    images_t = images.T
-    sw_t = sw.T
+    # (K, N) rows, stored once: left to fusion, the transpose is re-read strided from the
+    # (N, K) input inside every per-light loop of every iteration.
+    images_t, sw_t = materialize((images.T, sw.T))
 
-    def ev(p, q):
-        return evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min)
+    def full(p, q):
+        return materialize(evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min))
 
-    p0, q0 = g0[:, 0], g0[:, 1]
-    s, cost, a, b, c, gr0, gr1 = ev(p0, q0)
+    def cost_at(p, q):
+        return evaluate_cost(rmap, lights, p, q, images_t, sw_t, imax, s_min)
+
     n = g0.shape[0]
     scale = jnp.sum(images * images * sw * sw, axis=1) + tiny
-    state = LMState(
-        p0, q0, s, cost, a, b, c, gr0, gr1,
-        jnp.full((n,), lam0, dtype),
-        cost <= cost_floor * scale,
-        jnp.zeros((n,), jnp.int32),
-    )
+    n_par = 3 if imax is None else 2
+    sigma2_factor = 2.0 / jnp.maximum(jnp.sum(sw * sw, axis=1) - n_par, 1.0)
+    floor = cost_floor * scale
 
-    def body(it, st: LMState) -> LMState:
-        damp = st.lam * 0.5 * (st.a + st.c) + tiny
-        a_d = st.a + damp
-        c_d = st.c + damp
-        det = a_d * c_d - st.b * st.b
+    def body(it, st):
+        p, q, lam, done, iters = st
+        _, cost, a, b, c, g0_, g1_ = full(p, q)
+        done = done | (cost <= floor)  # already at the float floor: nothing to improve
+        damp = lam * 0.5 * (a + c) + tiny
+        a_d = a + damp
+        c_d = c + damp
+        det = a_d * c_d - b * b
         det = jnp.where(det > 0, det, tiny)
-        d0 = -(c_d * st.g0 - st.b * st.g1) / det
-        d1 = -(a_d * st.g1 - st.b * st.g0) / det
-        metric = jax.lax.rsqrt(1.0 + st.p * st.p + st.q * st.q)  # bound on |dn/dg|
+        d0 = -(c_d * g0_ - b * g1_) / det
+        d1 = -(a_d * g1_ - b * g0_) / det
+        metric = jax.lax.rsqrt(1.0 + p * p + q * q)  # bound on |dn/dg|
         rot = jnp.sqrt(d0 * d0 + d1 * d1) * metric
         shrink = jnp.minimum(1.0, max_rotation / jnp.maximum(rot, tiny))
         step = rot * shrink
-        p_t, q_t = materialize((st.p + d0 * shrink, st.q + d1 * shrink))
-        s_t, cost_t, a_t, b_t, c_t, g0_t, g1_t = ev(p_t, q_t)
+        p_t, q_t = materialize((p + d0 * shrink, q + d1 * shrink))
+        _, cost_t = cost_at(p_t, q_t)
         cost_t = materialize(cost_t)
-        ok_t = jnp.isfinite(cost_t) & jnp.isfinite(a_t) & jnp.isfinite(c_t)
-        accept = ok_t & (cost_t < st.cost) & ~st.done
+        accept = jnp.isfinite(cost_t) & (cost_t < cost) & ~done
         small = step <= xtol
-        # Converged: an accepted step below xtol, a cost at the float floor, or (near
+        # Statistically negligible: an accepted Gauss-Newton-like step (lam < 1) below stol
+        # standard deviations of the normal's direction (sigma^2 (J^T J)^-1 with
+        # sigma^2 = 2C/(n - P)): noisy pixels stop once they move far less than their own
+        # uncertainty (noise-free ones, with sigma ~ 0, fall back to xtol).
+        det_jtj = a * c - b * b
+        var_g = sigma2_factor * cost * (a + c) / jnp.where(det_jtj > 0, det_jtj, jnp.inf)
+        negligible = small | ((step <= stol * metric * jnp.sqrt(var_g)) & (lam < 1.0))
+        # Converged: an accepted negligible step, a cost at the float floor, or (near
         # Gauss-Newton, lam < 1) a relative cost decrease below ftol.
-        tiny_gain = (st.cost - cost_t) <= ftol * st.cost
-        newly_done = accept & (small | (cost_t <= cost_floor * scale) | (tiny_gain & (st.lam < 1.0)))
+        tiny_gain = (cost - cost_t) <= ftol * cost
+        newly_done = accept & (negligible | (cost_t <= floor) | (tiny_gain & (lam < 1.0)))
         # A rejected step already below xtol: the cost is at its float floor, converged.
-        newly_done = newly_done | (~accept & small & ~st.done)
-        lam = jnp.where(accept, jnp.maximum(st.lam * 0.3, 1e-9), jnp.minimum(st.lam * 5.0, 1e9))
-
-        def pick(new, old):
-            return jnp.where(accept, new, old)
-
-        return LMState(
-            pick(p_t, st.p),
-            pick(q_t, st.q),
-            pick(s_t, st.s),
-            pick(cost_t, st.cost),
-            pick(a_t, st.a),
-            pick(b_t, st.b),
-            pick(c_t, st.c),
-            pick(g0_t, st.g0),
-            pick(g1_t, st.g1),
-            jnp.where(st.done, st.lam, lam),
-            st.done | newly_done,
-            jnp.where(st.done, st.iters, it + 1).astype(jnp.int32),
+        newly_done = newly_done | (~accept & small & ~done)
+        lam_new = jnp.where(accept, jnp.maximum(lam * 0.3, 1e-9), jnp.minimum(lam * 5.0, 1e9))
+        return (
+            jnp.where(accept, p_t, p),
+            jnp.where(accept, q_t, q),
+            jnp.where(done, lam, lam_new),
+            done | newly_done,
+            jnp.where(done, iters, it + 1).astype(jnp.int32),
         )
 
-    return jax.lax.fori_loop(0, n_iter, body, state)
+    state = (g0[:, 0], g0[:, 1], jnp.full((n,), lam0, dtype), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32))
+    if stop_at is None:
+        p, q, lam, done, iters = jax.lax.fori_loop(0, n_iter, body, state)
+    else:
+        # Stop early once at most ``stop_at`` pixels are still iterating (the caller hands
+        # those to a compacted pass), so the batch does not run to its slowest pixel.
+        def cond(c):
+            it, st = c
+            return (it < n_iter) & (jnp.sum(~st[3]) > stop_at)
+
+        _, (p, q, lam, done, iters) = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body(c[0], c[1])), (0, state))
+    s, cost = cost_at(p, q)
+    return LMState(p, q, s, cost, lam, done | (cost <= floor), iters)

@@ -133,7 +133,7 @@ def _reduced_cost(rmap, lights, g, images, sw, imax):
     return 0.5 * jnp.sum(e * e)
 
 
-def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter):
+def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter, stop_at=None):
     if backend == "fused":
         st = fused_lm(
             rmap,
@@ -145,6 +145,8 @@ def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter):
             n_iter=n_iter,
             max_rotation=opts["max_rotation"],
             xtol=opts["xtol"],
+            stol=opts["xtol_std"],
+            stop_at=stop_at,
         )
         return st.g, st.s, st.cost, st.done, st.iters
     s0 = jnp.ones(g0.shape[0], images.dtype)
@@ -219,91 +221,117 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     dtype = images.dtype
     backend = opts["backend"]
     g0 = _lambertian_start(lights, images, sw)
-    g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter)
-    npx = g.shape[0]
+    npx = g0.shape[0]
+    fused = backend == "fused"
+    # Pixels are handed on to later passes in blocks of ``block`` (a 32nd of the chunk): the
+    # first pass stops once at most one block's worth is still iterating.
+    block = max(64, _round_up(npx // 32, 8)) if npx > 64 else npx
+    stop_at = block // 2 if (fused and opts["refine"]) else None
+    g, s, cost, done, iters = _run_backend(
+        backend, rmap, lights, images, sw, imax, g0, opts, n_iter, stop_at=stop_at
+    )
     state = dict(g=g, s=s, cost=cost, done=done, iters=iters)
 
-    def run_subset(sel, capacity, starts, steps):
-        """LM on the (at most ``capacity``) pixels where ``sel``: compacted, so the work is
-        proportional to the subset, not the image. Returns per-slot results and indices."""
-        idx = jnp.nonzero(sel, size=capacity, fill_value=npx)[0]
-        valid = idx < npx
-        gi = jnp.minimum(idx, npx - 1)
-        sw_i = sw[gi] * valid[:, None]
-        out = _run_backend(
-            backend, rmap, lights, images[gi], sw_i, None if imax is None else imax[gi],
-            starts[gi], opts, steps,
-        )
-        return idx, valid, gi, out
+    def for_blocks(sel, size, carry, fn):
+        """Run ``fn(carry, idx, valid, gi) -> carry`` on the pixels where ``sel``, compacted
+        into blocks of ``size`` (as many blocks as needed, so the work is proportional to
+        the number of selected pixels and no pixel is left out)."""
+        idx_all = jnp.nonzero(sel, size=npx + size, fill_value=npx)[0]
+        n_blocks = (jnp.sum(sel) + size - 1) // size
 
-    def merge(idx, take, new):
+        def body(bk, c):
+            idx = jax.lax.dynamic_slice(idx_all, (bk * size,), (size,))
+            valid = idx < npx
+            return fn(c, idx, valid, jnp.minimum(idx, npx - 1))
+
+        return jax.lax.fori_loop(0, n_blocks, body, carry)
+
+    def run_on(gi, valid, starts, steps):
+        sw_i = sw[gi] * valid[:, None]
+        return _run_backend(
+            backend, rmap, lights, images[gi], sw_i, None if imax is None else imax[gi],
+            starts, opts, steps, stop_at=0 if fused else None,
+        )
+
+    def merged(st, idx, take, new):
+        out = dict(st)
         for k_, v in new.items():
-            cur = state[k_]
+            cur = st[k_]
             old = cur[jnp.minimum(idx, npx - 1)]
             t = take.reshape(take.shape + (1,) * (v.ndim - 1))
-            state[k_] = cur.at[idx].set(jnp.where(t, v, old), mode="drop")
+            out[k_] = cur.at[idx].set(jnp.where(t, v, old), mode="drop")
+        return out
 
-    cap_small = max(64, _round_up(npx // 8, 8)) if npx > 64 else npx
-    cap_quarter = max(64, _round_up(npx // 4, 8)) if npx > 64 else npx
-    if opts["refine"] and backend == "fused":
-        # Stragglers (not converged in the fixed budget) continue on their own, so the whole
-        # image does not pay for the slowest pixels (cf. a vmapped while_loop).
-        sel = active & ~state["done"]
-        idx, valid, gi, (g2, s2, c2, d2, it2) = run_subset(sel, cap_small, state["g"], opts["refine_steps"])
-        take = valid & (c2 <= state["cost"][gi])
-        merge(idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + state["iters"][gi]))
+    if opts["refine"] and fused:
+        # Stragglers (not converged when the first pass stopped) continue on their own, so
+        # the whole image does not pay for the slowest pixels (cf. a vmapped while_loop).
+        def refine(st, idx, valid, gi):
+            g2, s2, c2, d2, it2 = run_on(gi, valid, st["g"][gi], opts["refine_steps"])
+            take = valid & (c2 <= st["cost"][gi])
+            return merged(st, idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + st["iters"][gi]))
+
+        state = for_blocks(active & ~state["done"], block, state, refine)
 
     restarted = jnp.zeros(npx, bool)
     ambiguous = jnp.zeros(npx, bool)
     mode = opts["multistart"]
     if mode:
-        g, cost = state["g"], state["cost"]
+        g_first, cost_first, done_first = state["g"], state["cost"], state["done"]
         scale = jnp.sum(images * images * sw * sw, axis=1) / jnp.maximum(jnp.sum(sw * sw, axis=1), 1.0)
         nobs = jnp.sum(sw * sw, axis=1)
         floor = 0.5 * nobs * (opts["ambiguity_rtol"] ** 2) * scale
         if mode == "all" or lights.shape[0] <= 4:
-            sel, capacity = active, npx
+            sel, size = active, npx
         else:
             # More than four lights: Theorem 6.1's twin solutions are non-generic, so only
-            # suspicious pixels (not converged, or a cost well above the image's typical
-            # cost) get the second start.
-            typical = jnp.nanmedian(jnp.where(active, cost / jnp.maximum(scale, 1e-30), jnp.nan))
-            suspicious = (~state["done"]) | (cost > 10.0 * typical * scale + floor)
-            sel, capacity = active & suspicious, cap_quarter
-        cands = _alt_starts(g, dtype)  # (N, C, 2)
-        n_first = jax.vmap(normal_of)(g)
-        idx = jnp.nonzero(sel, size=capacity, fill_value=npx)[0]
-        valid = idx < npx
-        gi = jnp.minimum(idx, npx - 1)
-        n_c = jax.vmap(jax.vmap(normal_of))(cands[gi])
-        far = angular_error_deg(n_c, n_first[gi][:, None, :]) > opts["restart_min_angle_deg"]
-        im_i, sw_i = images[gi], sw[gi]
-        if imax is None:
-            cc = jax.vmap(
-                lambda gs, im, w: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, None))(gs)
-            )(cands[gi], im_i, sw_i)
-        else:
-            cc = jax.vmap(
-                lambda gs, im, w, m: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, m))(gs)
-            )(cands[gi], im_i, sw_i, imax[gi])
-        cc = jnp.where(far & jnp.isfinite(cc), cc, jnp.inf)
-        best = jnp.argmin(cc, axis=1)
-        g_alt0 = jnp.take_along_axis(cands[gi], best[:, None, None], axis=1)[:, 0]
-        starts = jnp.zeros_like(g).at[idx].set(g_alt0, mode="drop")
-        _, _, _, (g2, s2, cost2, done2, iters2) = run_subset(sel, capacity, starts, n_iter)
-        cost1 = cost[gi]
-        # Costs closer than float resolution are ties: keep the first solution then.
+            # suspicious pixels get the second start: not converged, or a cost well above
+            # the image's typical cost both per observation and relative to the pixel's
+            # brightness (the local minima of sharp lobes misfit systematically; noise
+            # alone does not put a pixel above both). Typical = median over a subsample.
+            stride = max(1, npx // 4096)
+            per_obs = cost_first / jnp.maximum(nobs, 1.0)
+            rel = cost_first / jnp.maximum(scale, 1e-30)
+            sub = active[::stride]
+            typ_obs = jnp.nanmedian(jnp.where(sub, per_obs[::stride], jnp.nan))
+            typ_rel = jnp.nanmedian(jnp.where(sub, rel[::stride], jnp.nan))
+            high = (per_obs > 10.0 * typ_obs) & (rel > 10.0 * typ_rel) & (cost_first > floor)
+            sel, size = active & (~done_first | high), block
+        n_first = jax.vmap(normal_of)(g_first)
         eps_rel = 1e-10 if dtype == jnp.float64 else 1e-5
-        tie = 0.5 * nobs[gi] * eps_rel**2 * scale[gi]
-        better = valid & jnp.isfinite(cost2) & (cost2 < cost1 * (1.0 - 1e-3) - tie)
-        c_best = jnp.minimum(cost1, cost2)
-        c_other = jnp.maximum(cost1, cost2)
-        both_fit = c_other <= jnp.maximum(2.0 * c_best, floor[gi])
-        apart = angular_error_deg(jax.vmap(normal_of)(g2), n_first[gi]) > opts["ambiguity_angle_deg"]
-        amb_i = valid & both_fit & apart & state["done"][gi] & done2
-        ambiguous = ambiguous.at[idx].set(amb_i, mode="drop")
-        restarted = restarted.at[idx].set(better & apart, mode="drop")
-        merge(idx, better, dict(g=g2, s=s2, cost=cost2, done=done2, iters=iters2))
+
+        def restart(c, idx, valid, gi):
+            st, amb, rst = c
+            cands = _alt_starts(g_first[gi], dtype)  # (B, C, 2)
+            n_c = jax.vmap(jax.vmap(normal_of))(cands)
+            far = angular_error_deg(n_c, n_first[gi][:, None, :]) > opts["restart_min_angle_deg"]
+            im_i, sw_i = images[gi], sw[gi]
+            if imax is None:
+                cc = jax.vmap(
+                    lambda gs, im, w: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, None))(gs)
+                )(cands, im_i, sw_i)
+            else:
+                cc = jax.vmap(
+                    lambda gs, im, w, m: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, m))(gs)
+                )(cands, im_i, sw_i, imax[gi])
+            cc = jnp.where(far & jnp.isfinite(cc), cc, jnp.inf)
+            best = jnp.argmin(cc, axis=1)
+            g_alt0 = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
+            g2, s2, cost2, done2, iters2 = run_on(gi, valid, g_alt0, n_iter + opts["refine_steps"])
+            cost1 = cost_first[gi]
+            # Costs closer than float resolution are ties: keep the first solution then.
+            tie = 0.5 * nobs[gi] * eps_rel**2 * scale[gi]
+            better = valid & jnp.isfinite(cost2) & (cost2 < cost1 * (1.0 - 1e-3) - tie)
+            c_best = jnp.minimum(cost1, cost2)
+            c_other = jnp.maximum(cost1, cost2)
+            both_fit = c_other <= jnp.maximum(2.0 * c_best, floor[gi])
+            apart = angular_error_deg(jax.vmap(normal_of)(g2), n_first[gi]) > opts["ambiguity_angle_deg"]
+            amb_i = valid & both_fit & apart & done_first[gi] & done2
+            amb = amb.at[idx].set(amb_i, mode="drop")
+            rst = rst.at[idx].set(better & apart, mode="drop")
+            st = merged(st, idx, better, dict(g=g2, s=s2, cost=cost2, done=done2, iters=iters2))
+            return st, amb, rst
+
+        state, ambiguous, restarted = for_blocks(sel, size, (state, ambiguous, restarted), restart)
 
     g, s, cost, done, iters = (state[k_] for k_ in ("g", "s", "cost", "done", "iters"))
 
@@ -477,6 +505,7 @@ def solve(
     noise_std: float | None = None,
     max_rotation: float = 0.2,
     xtol: float | None = None,
+    xtol_std: float | None = None,
     ambiguity_angle_deg: float = 2.0,
     ambiguity_rtol: float = 1e-3,
     identifiability_tol: float = 1e-3,
@@ -513,6 +542,11 @@ def solve(
     - ``max_rotation``: LM step limit, radians of normal rotation per iteration.
     - ``xtol``: convergence when a step rotates the normal by less than this (radians;
       default 2e-6 in float32, 1e-10 in float64).
+    - ``xtol_std``: also converged when an accepted Gauss–Newton step rotates the normal by
+      less than this many of its own standard deviations ($\sigma^2 (J^\top J)^{-1}$ from
+      the residual): noisy pixels stop once they move far less than their uncertainty
+      (default 0.05 in float32; 0, i.e. off, in float64, where full convergence is wanted,
+      e.g. for gradients compared with finite differences). Fused backend only.
     - ``ambiguity_angle_deg``, ``ambiguity_rtol``, ``identifiability_tol``: the ambiguity
       test (see the module docs).
     - ``loss``: ``"l2"`` (default), or a robust ``"huber"`` / ``"cauchy"`` loss against
@@ -564,6 +598,7 @@ def solve(
         multistart=_multistart_mode(multistart),
         max_rotation=float(max_rotation),
         xtol=float(xtol if xtol is not None else (1e-10 if f64 else 2e-6)),
+        xtol_std=float(xtol_std if xtol_std is not None else (0.0 if f64 else 0.05)),
         noise_std=noise_std,
         ambiguity_angle_deg=float(ambiguity_angle_deg),
         ambiguity_rtol=float(ambiguity_rtol),
