@@ -95,70 +95,156 @@ def _normal_and_tangents(p, q):
     return n, dndp, dndq
 
 
-def _projection(rw, wi, imax, s_min):
-    r"""Variable projection: $s = \max(R^\top I / R^\top R, s_{min})$ from weighted model
-    values and images (lists of ``(N,)``), with ``1/RᵀR`` (0 where RᵀR = 0)."""
-    rr = sum(x * x for x in rw)
-    pos = rr > 0
-    inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
-    if imax is not None:
-        return imax, inv_rr
-    ri = sum(x * y for x, y in zip(rw, wi))
-    return jnp.maximum(jnp.where(pos, ri * inv_rr, s_min), s_min), inv_rr
+def _dot(vs, c):
+    """``vs (N, 3) · c (3,)`` written elementwise (a dot would be a library call)."""
+    return vs[:, 0] * c[0] + vs[:, 1] * c[1] + vs[:, 2] * c[2]
 
 
-def evaluate_cost(rmap, lights, p, q, images_t, sw_t, imax, s_min):
-    """``(s, cost)``, each ``(N,)``, at gradients ``(p, q)`` (model values only)."""
-    inv = jax.lax.rsqrt(1.0 + p * p + q * q)
-    n = jnp.stack([-p * inv, -q * inv, inv], axis=-1)
-    k = lights.shape[0]
-    rs = materialize([jax.vmap(lambda nv, light=lights[l]: rmap(light, nv))(n) for l in range(k)])
-    rw = [sw_t[l] * rs[l] for l in range(k)]
-    wi = [sw_t[l] * images_t[l] for l in range(k)]
-    s, _ = _projection(rw, wi, imax, s_min)
-    s = materialize(s)
-    e = [s * r - i for r, i in zip(rw, wi)]  # explicit residuals: float32 precision
-    return s, 0.5 * sum(x * x for x in e)
+def _lobe_form(rmap):
+    """The lobes and backscatter of an m-lobed map evaluated by eq. (14) itself, or None
+    for any other map (which is then differentiated as a black box)."""
+    from ..reflectance._lobes import AbstractLobe
+    from ..reflectance._mlobed import AbstractMLobedMap, Lambertian
+
+    if not isinstance(rmap, AbstractMLobedMap):
+        return None
+    own_call = type(rmap).__call__ in (AbstractMLobedMap.__call__, Lambertian.__call__)
+    lobes = rmap.lobes
+    if not own_call or any(type(lb).__call__ is not AbstractLobe.__call__ for lb in lobes):
+        return None
+    return lobes, rmap.backscatter
 
 
-def evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min):
-    r"""``(s, cost, a, b, c, g0, g1)``, each ``(N,)``, at gradients ``(p, q)``: the cost,
-    $J^\top J = [[a, b], [b, c]]$ and $J^\top e = (g_0, g_1)$ of the reduced problem.
+def _model_and_partials(rmap, lights, p, q, sw_t=None):
+    r"""Per-light ``(R_l, ∂R_l/∂p, ∂R_l/∂q)``, lists of ``(N,)``.
 
-    ``images_t, sw_t (K, N)``; ``imax (N,)`` or ``None`` (eq. 16, variable projection).
+    For an m-lobed map (eq. 14) the structure is used: with $x_j = p_{lj}^	op n$,
+    $R_l = \sum_j 
+ho_j\Phi_j(x_j) + b$ and $\partial R_l/\partial g = \sum_j
+    
+ho_j\Phi_j'(x_j)\, p_{lj}^	op \partial n/\partial g$ where lit ($i_l^	op n > 0$),
+    else 0. Each profile's value and slope (one scalar JVP) are materialised once, so the
+    profile's polynomial/branch code is not recomputed for each of the three outputs.
+    Other maps are linearised with respect to the normal as a black box. With weights
+    ``sw_t (K, N)`` the three are returned multiplied by them.
     """
     n, dndp, dndq = _normal_and_tangents(p, q)
-    k = lights.shape[0]
+    form = _lobe_form(rmap)
     rs, dps, dqs = [], [], []
-    for l in range(k):
+    for l in range(lights.shape[0]):
+        light = lights[l]
+        if form is not None:
+            lobes, back = form
+            lit = _dot(n, light) > 0
+            total = back
+            dp = dq = 0.0
+            for lobe in lobes:
+                pdir = lobe.principal_direction(light)
+                x = _dot(n, pdir)
+                phi, dphi = jax.jvp(lobe.profile, (x,), (jnp.ones_like(x),))
+                (z,) = materialize_complex([jax.lax.complex(phi, dphi)])  # one loop for both
+                phi, dphi = jnp.real(z), jnp.imag(z)
+                total = total + lobe.albedo * phi
+                dp = dp + lobe.albedo * dphi * _dot(dndp, pdir)
+                dq = dq + lobe.albedo * dphi * _dot(dndq, pdir)
+            zero = jnp.zeros_like(x)
+            rs.append(jnp.where(lit, total, zero))
+            dps.append(jnp.where(lit, dp, zero))
+            dqs.append(jnp.where(lit, dq, zero))
+            continue
 
-        def f(nb, light=lights[l]):
+        def f(nb, light=light):
             return jax.vmap(lambda nv: rmap(light, nv))(nb)
 
-        # Linearise once and store the linearisation's residuals (the lobes' values and
-        # slopes): evaluating the two JVPs directly made each of r, ∂r/∂p and ∂r/∂q its own
-        # loop, each recomputing the map's polynomial/branch code (2x the work).
+        # Linearise once and store the linearisation's residuals: evaluating the two JVPs
+        # directly made each of r, ∂r/∂p and ∂r/∂q its own loop, each recomputing the map.
         r, lin = jax.linearize(f, n)
         lin = materialize(lin)
         rs.append(r)
         dps.append(lin(dndp))
         dqs.append(lin(dndq))
-    rs, dps, dqs = materialize((rs, dps, dqs))
-    w = [sw_t[l] for l in range(k)]
-    wi = [w[l] * images_t[l] for l in range(k)]
-    rw = [w[l] * rs[l] for l in range(k)]
-    dpw = [w[l] * dps[l] for l in range(k)]
-    dqw = [w[l] * dqs[l] for l in range(k)]
+    if sw_t is not None:
+        rs, dps, dqs = ([sw_t[l] * v[l] for l in range(len(v))] for v in (rs, dps, dqs))
+    # R and ∂R/∂p share a loop as one complex array (see _paired_sums).
+    zs = materialize_complex([jax.lax.complex(r, d) for r, d in zip(rs, dps)])
+    return [jnp.real(z) for z in zs], [jnp.imag(z) for z in zs], materialize(dqs)
+
+
+def gram(rmap, lights, g, sw, s, with_scale: bool):
+    r"""Gauss–Newton matrix $J^\top J$ of the full problem at gradients ``g (N, 2)``:
+    ``(N, 3, 3)`` for the unknowns $(p, q, s)$ (``with_scale``) or ``(N, 2, 2)`` for $(p, q)$,
+    with $J_l = (s\,\partial R_l/\partial p,\ s\,\partial R_l/\partial q,\ R_l)$ weighted
+    by ``sw (N, K)``; ``s (N,)``. Elementwise over pixels (struct of arrays)."""
+    rs, dps, dqs = _model_and_partials(rmap, lights, g[:, 0], g[:, 1])
+    k = lights.shape[0]
+    sw_t = sw.T
+    jp = [s * sw_t[l] * dps[l] for l in range(k)]
+    jq = [s * sw_t[l] * dqs[l] for l in range(k)]
 
     def ssum(xs, ys):
         return sum(x * y for x, y in zip(xs, ys))
 
+    a, b, c = ssum(jp, jp), ssum(jp, jq), ssum(jq, jq)
+    if not with_scale:
+        return jnp.stack([jnp.stack([a, b], -1), jnp.stack([b, c], -1)], -2)
+    jr = [sw_t[l] * rs[l] for l in range(k)]
+    d, e, f = ssum(jp, jr), ssum(jq, jr), ssum(jr, jr)
+    return jnp.stack([jnp.stack([a, b, d], -1), jnp.stack([b, c, e], -1), jnp.stack([d, e, f], -1)], -2)
+
+
+def evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min):
+    """``(s, cost)``, each ``(N,)``, at gradients ``(p, q)`` (model values only); ``wi`` the
+    weighted images (K ``(N,)``), ``sw_t (K, N)`` the weights."""
+    inv = jax.lax.rsqrt(1.0 + p * p + q * q)
+    n = jnp.stack([-p * inv, -q * inv, inv], axis=-1)
+    k = lights.shape[0]
+    rw = materialize([sw_t[l] * jax.vmap(lambda nv, light=lights[l]: rmap(light, nv))(n) for l in range(k)])
     if imax is None:
-        rdp, rdq = ssum(rw, dpw), ssum(rw, dqw)
-        s, inv_rr = _projection(rw, wi, None, s_min)
+        ((rr, ri),) = _paired_sums([((rw, rw), (rw, wi))])
+        pos = rr > 0
+        s = jnp.maximum(jnp.where(pos, ri / jnp.where(pos, rr, 1.0), s_min), s_min)
+        s = materialize(s)
+    else:
+        s = imax
+    e = [s * r - i for r, i in zip(rw, wi)]  # explicit residuals: float32 precision
+    return s, 0.5 * sum(x * x for x in e)
+
+
+def _paired_sums(pairs):
+    """``[(Σ x y, Σ u v), ...]`` over lights, each pair computed in one loop over the
+    pixels: XLA:CPU gives every output array its own loop, which re-reads all the
+    per-light inputs, so two sums share a loop as the real and imaginary part of one
+    complex array (half the memory traffic)."""
+    packed = materialize_complex(
+        [jax.lax.complex(sum(x * y for x, y in zip(*xy)), sum(u * v for u, v in zip(*uv))) for xy, uv in pairs]
+    )
+    return [(jnp.real(z), jnp.imag(z)) for z in packed]
+
+
+def materialize_complex(zs):
+    """[`materialize`][] for complex arrays."""
+    pred = jnp.real(zs[0]).reshape(-1)[0] > -jnp.inf
+    return jax.lax.cond(pred, lambda t: t, lambda t: [-(-z) for z in t], zs)
+
+
+def evaluate(rmap, lights, p, q, wi, sw_t, imax, s_min):
+    r"""``(s, cost, a, b, c, g0, g1)``, each ``(N,)``, at gradients ``(p, q)``: the cost,
+    $J^\top J = [[a, b], [b, c]]$ and $J^\top e = (g_0, g_1)$ of the reduced problem.
+
+    ``wi``: the weighted images, a list of K ``(N,)``; ``sw_t (K, N)`` the weights;
+    ``imax (N,)`` or ``None`` (eq. 16, variable projection).
+    """
+    rw, dpw, dqw = _model_and_partials(rmap, lights, p, q, sw_t)
+    if imax is None:
+        (rr, ri), (rdp, rdq), (idp, idq) = _paired_sums(
+            [((rw, rw), (rw, wi)), ((rw, dpw), (rw, dqw)), ((wi, dpw), (wi, dqw))]
+        )
+        pos = rr > 0
+        inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
+        s = jnp.maximum(jnp.where(pos, ri * inv_rr, s_min), s_min)
         # c = (s Rᵀ D + eᵀ D)/RᵀR with eᵀD = s RᵀD − IᵀD.
-        cp = (2.0 * s * rdp - ssum(wi, dpw)) * inv_rr
-        cq = (2.0 * s * rdq - ssum(wi, dqw)) * inv_rr
+        cp = (2.0 * s * rdp - idp) * inv_rr
+        cq = (2.0 * s * rdq - idq) * inv_rr
         s, cp, cq = materialize((s, cp, cq))
         jp = [s * d - r * cp for r, d in zip(rw, dpw)]
         jq = [s * d - r * cq for r, d in zip(rw, dqw)]
@@ -168,10 +254,8 @@ def evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min):
         jq = [s * d for d in dqw]
     # Explicit residuals and Jacobian rows (not expanded sums): float32 precision.
     e = [s * r - i for r, i in zip(rw, wi)]
-    cost = 0.5 * ssum(e, e)
-    a, b, c = ssum(jp, jp), ssum(jp, jq), ssum(jq, jq)
-    g0, g1 = ssum(jp, e), ssum(jq, e)
-    return s, cost, a, b, c, g0, g1
+    (a, b), (c, g0), (g1, cost2) = _paired_sums([((jp, jp), (jp, jq)), ((jq, jq), (jp, e)), ((jq, e), (e, e))])
+    return s, 0.5 * cost2, a, b, c, g0, g1
 
 
 def fused_lm(
@@ -206,13 +290,15 @@ def fused_lm(
         ftol = 1e-10 if dtype == jnp.float64 else 1e-5
     # (K, N) rows, stored once: left to fusion, the transpose is re-read strided from the
     # (N, K) input inside every per-light loop of every iteration.
-    images_t, sw_t = materialize((images.T, sw.T))
+    # The weighted images are loop-invariant: stored once as K rows.
+    sw_t = materialize(sw.T)
+    wi = materialize([sw_t[l] * images[:, l] for l in range(lights.shape[0])])
 
     def full(p, q):
-        return materialize(evaluate(rmap, lights, p, q, images_t, sw_t, imax, s_min))
+        return materialize(evaluate(rmap, lights, p, q, wi, sw_t, imax, s_min))
 
     def cost_at(p, q):
-        return evaluate_cost(rmap, lights, p, q, images_t, sw_t, imax, s_min)
+        return evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min)
 
     n = g0.shape[0]
     scale = jnp.sum(images * images * sw * sw, axis=1) + tiny

@@ -37,17 +37,6 @@ def model(rmap, lights, g):
     return jax.vmap(lambda light: rmap(light, n))(lights)
 
 
-def model_and_jacobian(rmap, lights, g):
-    """``(R (K,), D (K, 2))`` with ``D = ∂R/∂g`` by forward mode (two JVPs)."""
-    basis = jnp.eye(2, dtype=g.dtype)
-
-    def push(t):
-        return jax.jvp(lambda gg: model(rmap, lights, gg), (g,), (t,))
-
-    r, d = jax.vmap(push, out_axes=(None, -1))(basis)
-    return r, d
-
-
 def full_cost(x, rmap, lights, images, sw, imax):
     """$C$ as a function of all unknowns ``x``: ``(p, q, s)`` for eq. (16) (``imax is None``),
     ``(p, q)`` for eq. (17). Used by the implicit-function-theorem backward pass and the

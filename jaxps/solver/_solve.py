@@ -47,9 +47,10 @@ from ..lights import is_concrete, validate
 from ..reflectance import AbstractReflectanceMap
 from ._backends import jaxopt_solve, optimistix_solve
 from ._fused import fused_lm
+from ._fused import gram as fused_gram
 from ._implicit import implicit_solution
 from ._lambertian import adjugate3_sym, solve3x3_sym
-from ._problem import model, model_and_jacobian, normal_of
+from ._problem import model, normal_of
 from ._status import Status, status_counts
 
 __all__ = ["solve", "SolveResult"]
@@ -360,18 +361,10 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     s = x[:, 2] if imax is None else imax
 
     # Local Jacobian, uncertainty, identifiability.
-    r, d = jax.vmap(lambda gg: model_and_jacobian(rmap, lights, gg))(jax.lax.stop_gradient(g))
     s_ng = jax.lax.stop_gradient(s)
-    rw = r * sw
-    dw = d * sw[:, :, None]
     n_used = jnp.sum(sw > 0, axis=1)
-    if imax is None:
-        jfull = jnp.concatenate([s_ng[:, None, None] * dw, rw[:, :, None]], axis=2)  # (N,K,3)
-        n_par = 3
-    else:
-        jfull = s_ng[:, None, None] * dw
-        n_par = 2
-    gram = jnp.einsum("nki,nkj->nij", jfull, jfull)
+    n_par = 3 if imax is None else 2
+    gram = fused_gram(rmap, lights, jax.lax.stop_gradient(g), sw, s_ng, imax is None)
     inv_gram, det_gram = _sym_inverse_det(gram)
     diag = jnp.diagonal(gram, axis1=1, axis2=2)
     prod_diag = jnp.prod(jnp.maximum(diag, jnp.finfo(dtype).tiny), axis=1)
