@@ -1,14 +1,15 @@
-r"""jaxps' own batched Levenberg–Marquardt: a fixed number of branch-free iterations for all
-pixels at once.
+r"""jaxps' own batched Levenberg–Marquardt: branch-free iterations for all pixels at once.
 
 Why not a vmapped ``while_loop``? Under ``vmap`` a while loop runs every pixel until the
 slowest one converges, and the tiny per-pixel linear algebra of library solvers lowers to
 batched LAPACK calls (PERFORMANCE-NOTES). Here every iteration is the same straight-line
 code for every pixel:
 
-1. the model, its two partials (forward-mode JVPs with respect to the normal) and the
-   variable projection of $s$ are evaluated at the current point, giving the cost,
-   $J^\top J$ and $J^\top e$ of the reduced problem (see [`jaxps.solver._problem`]);
+1. the model and its two partials are evaluated at the current point (for m-lobed maps
+   through their lobes, eq. 14: each profile's value and slope by one scalar JVP; other
+   maps by linearising with respect to the normal), then the variable projection of $s$,
+   giving the cost, $J^\top J$ and $J^\top e$ of the reduced problem
+   (see [`jaxps.solver._problem`]);
 2. damped 2×2 system $(J^\top J + \lambda\,\bar d\, I)\,\delta = -J^\top e$ solved in closed
    form ($\bar d$ = mean diagonal of $J^\top J$, Marquardt's scaling made isotropic);
 3. the step is limited to ``max_rotation`` radians of normal rotation, using
@@ -19,24 +20,32 @@ code for every pixel:
    it (×5).
 
 A pixel is *converged* once an accepted step moves the normal by less than ``xtol`` radians
-(or its cost is below the float floor, or, near Gauss–Newton, its relative cost decrease is
-below ``ftol``); converged pixels are frozen.
+or (near Gauss–Newton) by less than ``stol`` of its own standard deviation, or its cost is
+below the float floor, or its relative cost decrease is below ``ftol``; converged pixels are
+frozen. The loop runs ``n_iter`` iterations, or stops as soon as at most ``stop_at`` pixels
+are unconverged (the solver hands those on to a compacted pass).
 
-**Layout, for XLA:CPU.** XLA:CPU emits one loop per output of a fusion and recomputes every
-shared sub-expression in each of them (``optimization_barrier`` does not stop it). So:
+**Layout, for XLA:CPU.** XLA:CPU has no multi-output loop fusion: every array a fusion
+produces is its own loop, into which cheap producers are duplicated (recomputed) and which
+re-reads all of its inputs (``optimization_barrier`` does not stop the duplication). So:
 
 - the state is a struct of ``(N,)`` arrays and the K lights are unrolled in Python, so that
   everything is elementwise over the pixels (no ``(N, K)`` reductions);
-- the per-light model values and partials are *materialised* once
-  ([`materialize`][jaxps.solver._fused.materialize]); then $s$ and the projection
-  coefficients $c = (s R^\top D + e^\top D)/R^\top R$ (from the sums $RR, RI, RD, ID$) are
-  materialised, and the residuals $e_l = sR_l - I_l$ and Jacobian rows
-  $J_l = sD_l - R_l c^\top$ are formed explicitly (not from expanded sums, which lose
-  float32 precision) for $C$, $J^\top J$ and $J^\top e$;
-- the trial point and its cost are materialised before the accept/reject update, and the
-  carried state is just $(p, q, \lambda)$, the converged flag and the iteration count
-  (carrying $J^\top J$ of the accepted point instead made every one of a dozen loop
-  outputs recompute its share of the evaluation: 2.3× slower per iteration).
+- values shared by several consumers are *materialised* once
+  ([`materialize`][jaxps.solver._fused.materialize]): each lobe's profile value and slope,
+  the per-light model and partials, then $s$ and the projection coefficients
+  $c = (s R^\top D + e^\top D)/R^\top R$; pairs of values that are consumed together share
+  one loop as the real and imaginary parts of a complex array (half the loops and half the
+  re-reading of the per-light inputs);
+- the residuals $e_l = sR_l - I_l$ and Jacobian rows $J_l = sD_l - R_l c^\top$ are formed
+  explicitly (not from expanded sums, which lose float32 precision) for $C$, $J^\top J$
+  and $J^\top e$;
+- the carried state is just $(p, q, \lambda)$, the converged flag and the iteration count
+  (carrying $J^\top J$ of the accepted point made every one of a dozen loop outputs
+  recompute its share of the evaluation).
+
+Measured on the 2-core CPU (eq. 12, K = 8, 65 536 px, float32): one iteration went from
+8.0 ms (vmapped per-pixel code) to 2.5 ms.
 """
 
 from __future__ import annotations
@@ -129,6 +138,8 @@ ho_j\Phi_j'(x_j)\, p_{lj}^	op \partial n/\partial g$ where lit ($i_l^	op n > 0$)
     ``sw_t (K, N)`` the three are returned multiplied by them.
     """
     n, dndp, dndq = _normal_and_tangents(p, q)
+    from ..reflectance._lobes import NormalLobe
+
     form = _lobe_form(rmap)
     rs, dps, dqs = [], [], []
     for l in range(lights.shape[0]):
@@ -142,8 +153,9 @@ ho_j\Phi_j'(x_j)\, p_{lj}^	op \partial n/\partial g$ where lit ($i_l^	op n > 0$)
                 pdir = lobe.principal_direction(light)
                 x = _dot(n, pdir)
                 phi, dphi = jax.jvp(lobe.profile, (x,), (jnp.ones_like(x),))
-                (z,) = materialize_complex([jax.lax.complex(phi, dphi)])  # one loop for both
-                phi, dphi = jnp.real(z), jnp.imag(z)
+                if not isinstance(lobe, NormalLobe):  # max(x, 0) is cheaper to recompute
+                    (z,) = materialize_complex([jax.lax.complex(phi, dphi)])  # one loop for both
+                    phi, dphi = jnp.real(z), jnp.imag(z)
                 total = total + lobe.albedo * phi
                 dp = dp + lobe.albedo * dphi * _dot(dndp, pdir)
                 dq = dq + lobe.albedo * dphi * _dot(dndq, pdir)

@@ -224,10 +224,14 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     g0 = _lambertian_start(lights, images, sw)
     npx = g0.shape[0]
     fused = backend == "fused"
-    # Pixels are handed on to later passes in blocks of ``block`` (a 32nd of the chunk): the
-    # first pass stops once at most one block's worth is still iterating.
-    block = max(64, _round_up(npx // 32, 8)) if npx > 64 else npx
-    stop_at = block // 2 if (fused and opts["refine"]) else None
+    # Pixels are handed on to later passes in compacted blocks (a 64th of the chunk for the
+    # stragglers, a 128th for second starts): the first pass stops once at most two blocks'
+    # worth are still iterating. Small blocks keep the slowest pixels cheap.
+    def block_of(frac):
+        return max(64, _round_up(npx // frac, 8)) if npx > 64 else npx
+
+    block = block_of(64)
+    stop_at = 2 * block if (fused and opts["refine"]) else None
     g, s, cost, done, iters = _run_backend(
         backend, rmap, lights, images, sw, imax, g0, opts, n_iter, stop_at=stop_at
     )
@@ -268,7 +272,10 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
         # the whole image does not pay for the slowest pixels (cf. a vmapped while_loop).
         def refine(st, idx, valid, gi):
             g2, s2, c2, d2, it2 = run_on(gi, valid, st["g"][gi], opts["refine_steps"])
-            take = valid & (c2 <= st["cost"][gi])
+            # The refinement starts where the first pass stopped and LM never increases the
+            # cost, so its result is taken (a cost comparison would hinge on rounding: the
+            # same point evaluated in a differently sized loop can differ in the last bit).
+            take = valid & jnp.isfinite(c2)
             return merged(st, idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + st["iters"][gi]))
 
         state = for_blocks(active & ~state["done"], block, state, refine)
@@ -296,7 +303,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             typ_obs = jnp.nanmedian(jnp.where(sub, per_obs[::stride], jnp.nan))
             typ_rel = jnp.nanmedian(jnp.where(sub, rel[::stride], jnp.nan))
             high = (per_obs > 10.0 * typ_obs) & (rel > 10.0 * typ_rel) & (cost_first > floor)
-            sel, size = active & (~done_first | high), block
+            sel, size = active & (~done_first | high), block_of(128)
         n_first = jax.vmap(normal_of)(g_first)
         eps_rel = 1e-10 if dtype == jnp.float64 else 1e-5
 
@@ -520,13 +527,15 @@ def solve(
       or an ``(H, W)`` map → normalized eq. (17), only the normal is solved.
     - ``mask``: boolean ``(H, W)``; pixels outside are ``MASKED`` and not solved.
     - ``backend``: ``"fused"`` (default), ``"optimistix"`` or ``"jaxopt"``.
-    - ``max_steps``: LM iterations (fused: fixed count, default 12 in float32 / 20 in
-      float64; library backends: maximum, default 100).
+    - ``max_steps``: LM iterations of the first pass (fused: default 12 in float32 / 20 in
+      float64, ending earlier once at most a 32nd of the chunk is still iterating; library
+      backends: maximum, default 100).
     - ``multistart``: the restart safeguard and the ambiguity test. ``True`` (default,
       "auto"): every pixel gets a second start when K ≤ 4 (where Theorem 6.1's twin
       solutions occur); with more lights only suspicious pixels (not converged, or a cost
-      ten times the image's typical cost), up to 1/4 of a chunk. ``"all"``: every pixel.
-      ``False``: off.
+      ten times the image's typical cost both per observation and relative to the pixel's
+      brightness), processed in compacted blocks (no pixel is left out). ``"all"``: every
+      pixel. ``False``: off.
     - ``shadow_threshold``: observations ≤ this are dropped as shadowed (default
       ``1e-3 × max(images)``).
     - ``saturation``: observations ≥ this are dropped as saturated (default: none).
@@ -547,9 +556,11 @@ def solve(
       ``robust_scale`` (intensity units; default 5 % of the pixel's brightest usable value).
       Gradients then treat the final weights as fixed.
     - ``chunk_size``: pixels per compiled call; all chunks reuse one compilation.
-    - ``refine_steps``: pixels not converged after the first ``max_steps`` iterations are
-      gathered (up to 1/8 of the pixels of a chunk) and continue for this many more
-      iterations (default ``3 × max_steps``; 0 disables). Fused backend only.
+    - ``refine_steps``: pixels not converged after the first pass are gathered into
+      compacted blocks (a 64th of a chunk each, as many as needed) and continue for up to
+      this many more iterations, each block until all its pixels converge (default
+      ``3 × max_steps``; 0 disables, and the first pass then runs all ``max_steps``).
+      Fused backend only.
     - ``progress``: optional ``progress(done, total)`` callback after each chunk.
     - ``devices``: ``None`` (default device), ``"all"`` or a list of JAX devices: each
       chunk's pixel axis is sharded over them (e.g. CPU devices made with
