@@ -16,6 +16,11 @@ call minus a warm call) is reported separately from run time (best of ``--repeat
     python benchmarks/bench_solver.py                     # K = 8, 256², noise-free and 1 %
     python benchmarks/bench_solver.py --lights 3 8 32 --sizes 64 128 256 512
     python benchmarks/bench_solver.py --vector512         # XLA_FLAGS prefer 512-bit vectors
+
+jaxps compiles its own core with ``xla_cpu_prefer_vector_width=512`` on CPU
+(``jaxps.solver._solve.CPU_COMPILER_OPTIONS``); the baselines run with XLA's defaults, as a
+user would run them. ``--vector512`` sets the same preference for every method through
+``XLA_FLAGS`` (a like-for-like comparison of the code rather than of the compiler options).
 """
 
 from __future__ import annotations

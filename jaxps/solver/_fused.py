@@ -124,47 +124,65 @@ def _lobe_form(rmap):
     return lobes, rmap.backscatter
 
 
+def _rows_dot(dirs, vs):
+    """``dirs (K, 3)`` against ``vs (N, 3)``: ``(K, N)``, written elementwise."""
+    return dirs[:, 0:1] * vs[None, :, 0] + dirs[:, 1:2] * vs[None, :, 1] + dirs[:, 2:3] * vs[None, :, 2]
+
+
+def _mlobed_stacked(form, lights, p, q, sw_t, partials=True):
+    """Eq. (14) and its partials for all K lights as ``(K, N)`` arrays (weighted by
+    ``sw_t``): ``(R, ∂R/∂p, ∂R/∂q)`` materialised (R and ∂R/∂p as one complex array), or
+    just R with ``partials=False``."""
+    from ..reflectance._lobes import NormalLobe
+
+    lobes, back = form
+    n, dndp, dndq = _normal_and_tangents(p, q)
+    k = lights.shape[0]
+    lit = _rows_dot(lights, n) > 0
+    total = back
+    dp = dq = 0.0
+    for lobe in lobes:
+        dirs = jnp.stack([lobe.principal_direction(lights[l]) for l in range(k)])
+        x = _rows_dot(dirs, n)
+        if not partials:
+            total = total + lobe.albedo * lobe.profile(x)
+            continue
+        phi, dphi = jax.jvp(lobe.profile, (x,), (jnp.ones_like(x),))
+        if not isinstance(lobe, NormalLobe):  # max(x, 0) is cheaper to recompute
+            (z,) = materialize_complex([jax.lax.complex(phi, dphi)])  # one loop for both
+            phi, dphi = jnp.real(z), jnp.imag(z)
+        total = total + lobe.albedo * phi
+        dp = dp + lobe.albedo * dphi * _rows_dot(dirs, dndp)
+        dq = dq + lobe.albedo * dphi * _rows_dot(dirs, dndq)
+    w = 1.0 if sw_t is None else sw_t
+    r = jnp.where(lit, total, 0.0) * w
+    if not partials:
+        return materialize(r)
+    # R and ∂R/∂p share a loop as one complex array (see _paired_sums).
+    (z,) = materialize_complex([jax.lax.complex(r, jnp.where(lit, dp, 0.0) * w)])
+    return jnp.real(z), jnp.imag(z), materialize(jnp.where(lit, dq, 0.0) * w)
+
+
 def _model_and_partials(rmap, lights, p, q, sw_t=None):
     r"""Per-light ``(R_l, ∂R_l/∂p, ∂R_l/∂q)``, lists of ``(N,)``.
 
-    For an m-lobed map (eq. 14) the structure is used: with $x_j = p_{lj}^	op n$,
-    $R_l = \sum_j 
-ho_j\Phi_j(x_j) + b$ and $\partial R_l/\partial g = \sum_j
-    
-ho_j\Phi_j'(x_j)\, p_{lj}^	op \partial n/\partial g$ where lit ($i_l^	op n > 0$),
-    else 0. Each profile's value and slope (one scalar JVP) are materialised once, so the
-    profile's polynomial/branch code is not recomputed for each of the three outputs.
-    Other maps are linearised with respect to the normal as a black box. With weights
-    ``sw_t (K, N)`` the three are returned multiplied by them.
+    For an m-lobed map (eq. 14) the structure is used: with $x_j = p_{lj}^\top n$,
+    $R_l = \sum_j \rho_j\Phi_j(x_j) + b$ and $\partial R_l/\partial g = \sum_j
+    \rho_j\Phi_j'(x_j)\, p_{lj}^\top \partial n/\partial g$ where lit ($i_l^\top n > 0$),
+    else 0, evaluated for all lights at once on ``(K, N)`` arrays (one loop per quantity,
+    not one per light). Each profile's value and slope (one scalar JVP) are materialised
+    once, so the profile's polynomial/branch code is not recomputed for each output.
+    Other maps are linearised with respect to the normal as a black box, light by light.
+    With weights ``sw_t (K, N)`` the three are returned multiplied by them.
     """
-    n, dndp, dndq = _normal_and_tangents(p, q)
-    from ..reflectance._lobes import NormalLobe
-
     form = _lobe_form(rmap)
+    if form is not None:
+        rw, dpw, dqw = _mlobed_stacked(form, lights, p, q, sw_t)
+        return [rw[l] for l in range(rw.shape[0])], [dpw[l] for l in range(rw.shape[0])], [dqw[l] for l in range(rw.shape[0])]
+    n, dndp, dndq = _normal_and_tangents(p, q)
     rs, dps, dqs = [], [], []
     for l in range(lights.shape[0]):
         light = lights[l]
-        if form is not None:
-            lobes, back = form
-            lit = _dot(n, light) > 0
-            total = back
-            dp = dq = 0.0
-            for lobe in lobes:
-                pdir = lobe.principal_direction(light)
-                x = _dot(n, pdir)
-                phi, dphi = jax.jvp(lobe.profile, (x,), (jnp.ones_like(x),))
-                if not isinstance(lobe, NormalLobe):  # max(x, 0) is cheaper to recompute
-                    (z,) = materialize_complex([jax.lax.complex(phi, dphi)])  # one loop for both
-                    phi, dphi = jnp.real(z), jnp.imag(z)
-                total = total + lobe.albedo * phi
-                dp = dp + lobe.albedo * dphi * _dot(dndp, pdir)
-                dq = dq + lobe.albedo * dphi * _dot(dndq, pdir)
-            zero = jnp.zeros_like(x)
-            rs.append(jnp.where(lit, total, zero))
-            dps.append(jnp.where(lit, dp, zero))
-            dqs.append(jnp.where(lit, dq, zero))
-            continue
-
         def f(nb, light=light):
             return jax.vmap(lambda nv: rmap(light, nv))(nb)
 
@@ -210,7 +228,12 @@ def evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min):
     inv = jax.lax.rsqrt(1.0 + p * p + q * q)
     n = jnp.stack([-p * inv, -q * inv, inv], axis=-1)
     k = lights.shape[0]
-    rw = materialize([sw_t[l] * jax.vmap(lambda nv, light=lights[l]: rmap(light, nv))(n) for l in range(k)])
+    form = _lobe_form(rmap)
+    if form is not None:
+        r_all = _mlobed_stacked(form, lights, p, q, sw_t, partials=False)
+        rw = [r_all[l] for l in range(k)]
+    else:
+        rw = materialize([sw_t[l] * jax.vmap(lambda nv, light=lights[l]: rmap(light, nv))(n) for l in range(k)])
     if imax is None:
         ((rr, ri),) = _paired_sums([((rw, rw), (rw, wi))])
         pos = rr > 0
@@ -362,7 +385,7 @@ def fused_lm(
 
     state = (g0[:, 0], g0[:, 1], jnp.full((n,), lam0, dtype), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32))
     if stop_at is None:
-        p, q, lam, done, iters = jax.lax.fori_loop(0, n_iter, body, state)
+        p, q, lam, done, iters = jax.lax.fori_loop(0, n_iter, body, state)[:5]
     else:
         # Stop early once at most ``stop_at`` pixels are still iterating (the caller hands
         # those to a compacted pass), so the batch does not run to its slowest pixel.
@@ -370,6 +393,7 @@ def fused_lm(
             it, st = c
             return (it < n_iter) & (jnp.sum(~st[3]) > stop_at)
 
-        _, (p, q, lam, done, iters) = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body(c[0], c[1])), (0, state))
+        _, out = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body(c[0], c[1])), (0, state))
+        p, q, lam, done, iters = out[:5]
     s, cost = cost_at(p, q)
     return LMState(p, q, s, cost, lam, done | (cost <= floor), iters)

@@ -407,7 +407,39 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     return out
 
 
-_solve_core_jit = eqx.filter_jit(_solve_core)
+#: XLA options for the compiled core on CPU: 512-bit vectors (measured 10–20 % per LM
+#: iteration on this 2-core AVX-512 CPU; plain XLA prefers 256-bit).
+CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
+
+def _core_split(rmap_dyn, lights, images, sw, imax, active, n_iter, dyn_opts, rmap_static, static_opts):
+    return _solve_core(
+        eqx.combine(rmap_dyn, rmap_static), lights, images, sw, imax, active, n_iter,
+        {**dict(static_opts), **dyn_opts},
+    )
+
+
+_core_compiled = {}
+
+
+def _solve_core_jit(rmap, lights, images, sw, imax, active, n_iter, opts, top_level=True):
+    """The jitted core: array leaves of the map and the array options are traced, the rest
+    is static (one compilation per map structure and option set). Compiler options are
+    only allowed on a top-level jit, so a call under an outer transformation
+    (``top_level=False``) uses XLA's defaults."""
+    rmap_dyn, rmap_static = eqx.partition(rmap, eqx.is_array)
+    dyn_opts = {k: v for k, v in opts.items() if isinstance(v, jax.Array)}
+    static_opts = tuple(sorted((k, v) for k, v in opts.items() if k not in dyn_opts))
+    key = (jax.default_backend(), top_level)
+    if key not in _core_compiled:
+        _core_compiled[key] = jax.jit(
+            _core_split,
+            static_argnums=(8, 9),
+            compiler_options=CPU_COMPILER_OPTIONS if key == ("cpu", True) else None,
+        )
+    return _core_compiled[key](
+        rmap_dyn, lights, images, sw, imax, active, n_iter, dyn_opts, rmap_static, static_opts
+    )
 
 
 # ----------------------------------------------------------------------------- input handling
@@ -617,8 +649,11 @@ def solve(
         library_atol=1e-10 if f64 else 1e-6,
         library_tol=1e-12 if f64 else 1e-5,
     )
+    # Under an outer jit the inputs may be concrete constants while the pre-solve outputs
+    # are tracers: both must be concrete for the chunked path.
     traced = not all(
-        is_concrete(x) for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images, imax), eqx.is_array))
+        is_concrete(x)
+        for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images, imax, active), eqx.is_array))
     )
     npx = clean.shape[0]
     # The fused backend's iteration counts are traced arguments (one compilation for any
@@ -626,7 +661,7 @@ def solve(
     n_steps = jnp.int32(opts["max_steps"])
     core_opts = dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps))
     if traced or npx == 0:
-        out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, n_steps, core_opts)
+        out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, n_steps, core_opts, top_level=False)
         return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
 
     # Concrete inputs: solve only the active pixels, in fixed-size chunks (one compilation).
@@ -648,20 +683,36 @@ def solve(
         pad = n_chunks * csize - n_act
         idx_p = np.concatenate([idx, np.full(pad, idx[0] if n_act else 0)])
         act_p = np.concatenate([np.ones(n_act, bool), np.zeros(pad, bool)])
+        if n_chunks == 1 and pad == 0 and n_act == npx and sharding is None:
+            # Every pixel active and one chunk: no gather or scatter.
+            out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, n_steps, core_opts)
+            if progress is not None:
+                jax.block_until_ready(out["status"])
+                progress(n_act, n_act)
+            return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
         pieces = []
         for c in range(n_chunks):
-            sl = idx_p[c * csize:(c + 1) * csize]
-            args = [clean[sl], sw[sl], None if imax_flat is None else imax_flat[sl], jnp.asarray(act_p[c * csize:(c + 1) * csize])]
+            sl = jnp.asarray(idx_p[c * csize:(c + 1) * csize])
+            args = [*_gather_rows(clean, sw, imax_flat, sl), jnp.asarray(act_p[c * csize:(c + 1) * csize])]
             if sharding is not None:
                 args = [None if a is None else jax.device_put(a, sharding) for a in args]
             pieces.append(_solve_core_jit(rmap, lights, *args, n_steps, core_opts))
             if progress is not None:
                 jax.block_until_ready(pieces[-1]["status"])  # report work done, not dispatched
                 progress(min((c + 1) * csize, n_act), n_act)
-        for key in pieces[0]:
-            results[key] = jnp.concatenate([p[key] for p in pieces], axis=0)[:n_act]
+        if len(pieces) == 1:
+            results = {key: v[:n_act] for key, v in pieces[0].items()}
+        else:
+            for key in pieces[0]:
+                results[key] = jnp.concatenate([p[key] for p in pieces], axis=0)[:n_act]
     out = _scatter(results, jnp.asarray(idx), npx, dtype)
     return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
+
+
+@jax.jit
+def _gather_rows(clean, sw, imax_flat, sl):
+    """The rows ``sl`` of one chunk, gathered in one dispatch."""
+    return clean[sl], sw[sl], None if imax_flat is None else imax_flat[sl]
 
 
 def _multistart_mode(m):
