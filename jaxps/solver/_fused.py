@@ -93,6 +93,12 @@ def materialize(tree):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
+def rowsum(x):
+    """``Σ_l x[:, l]`` of an ``(N, K)`` array, unrolled over the K columns: an elementwise
+    loop over the pixels on all cores (the axis-1 reduction ran single-threaded)."""
+    return sum(x[:, l] for l in range(x.shape[1]))
+
+
 def _normal_and_tangents(p, q):
     """Unit normal n(p, q) and ∂n/∂p, ∂n/∂q, each ``(N, 3)``."""
     w2 = 1.0 + p * p + q * q
@@ -336,9 +342,9 @@ def fused_lm(
         return evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min)
 
     n = g0.shape[0]
-    scale = jnp.sum(images * images * sw * sw, axis=1) + tiny
+    scale = rowsum(images * images * sw * sw) + tiny
     n_par = 3 if imax is None else 2
-    sigma2_factor = 2.0 / jnp.maximum(jnp.sum(sw * sw, axis=1) - n_par, 1.0)
+    sigma2_factor = 2.0 / jnp.maximum(rowsum(sw * sw) - n_par, 1.0)
     floor = cost_floor * scale
 
     def body(it, st):

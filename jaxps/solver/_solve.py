@@ -48,6 +48,7 @@ from ..reflectance import AbstractReflectanceMap
 from ._backends import jaxopt_solve, optimistix_solve
 from ._fused import fused_lm
 from ._fused import gram as fused_gram
+from ._fused import rowsum, _normal_and_tangents
 from ._implicit import implicit_solution
 from ._lambertian import adjugate3_sym, solve3x3_sym
 from ._problem import model, normal_of
@@ -176,8 +177,15 @@ def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter, stop
 
 def _lambertian_start(lights, images, sw):
     w = sw * sw
-    m = jnp.einsum("nk,ki,kj->nij", w, lights, lights)
-    b = jnp.einsum("nk,nk,ki->ni", w, images, lights)
+    wi = w * images
+    k = lights.shape[0]
+    # Weighted normal equations m = Σ_l w_l l_l l_lᵀ, b = Σ_l w_l I_l l_l, unrolled over the
+    # lights (elementwise over the pixels; the einsums ran as single-threaded contractions).
+    m = jnp.stack(
+        [jnp.stack([sum(w[:, l] * lights[l, i] * lights[l, j] for l in range(k)) for j in range(3)], -1) for i in range(3)],
+        -2,
+    )
+    b = jnp.stack([sum(wi[:, l] * lights[l, i] for l in range(k)) for i in range(3)], -1)
     nt, good = solve3x3_sym(m, b)
     nt = jnp.where(good[:, None], nt, jnp.asarray([0.0, 0.0, 1.0], images.dtype))
     # Keep the start visible and away from grazing (zenith <= ~80°).
@@ -285,8 +293,8 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     mode = opts["multistart"]
     if mode:
         g_first, cost_first, done_first = state["g"], state["cost"], state["done"]
-        scale = jnp.sum(images * images * sw * sw, axis=1) / jnp.maximum(jnp.sum(sw * sw, axis=1), 1.0)
-        nobs = jnp.sum(sw * sw, axis=1)
+        nobs = rowsum(sw * sw)
+        scale = rowsum(images * images * sw * sw) / jnp.maximum(nobs, 1.0)
         floor = 0.5 * nobs * (opts["ambiguity_rtol"] ** 2) * scale
         if mode == "all" or lights.shape[0] <= 4:
             sel, size = active, npx
@@ -296,7 +304,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             # the image's typical cost both per observation and relative to the pixel's
             # brightness (the local minima of sharp lobes misfit systematically; noise
             # alone does not put a pixel above both). Typical = median over a subsample.
-            stride = max(1, npx // 4096)
+            stride = max(1, npx // 1024)
             per_obs = cost_first / jnp.maximum(nobs, 1.0)
             rel = cost_first / jnp.maximum(scale, 1e-30)
             sub = active[::stride]
@@ -369,7 +377,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
 
     # Local Jacobian, uncertainty, identifiability.
     s_ng = jax.lax.stop_gradient(s)
-    n_used = jnp.sum(sw > 0, axis=1)
+    n_used = rowsum((sw > 0).astype(jnp.int32))
     n_par = 3 if imax is None else 2
     gram = fused_gram(rmap, lights, jax.lax.stop_gradient(g), sw, s_ng, imax is None)
     inv_gram, det_gram = _sym_inverse_det(gram)
@@ -381,9 +389,14 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     if opts["noise_std"] is not None:
         sigma2 = jnp.full_like(sigma2, opts["noise_std"] ** 2)
     cov = inv_gram * sigma2[:, None, None]
-    jn = jax.vmap(jax.jacfwd(normal_of))(jax.lax.stop_gradient(g))  # (N, 3, 2)
-    cov_n = jnp.einsum("nia,nab,njb->nij", jn, cov[:, :2, :2], jn)
-    normal_std = jnp.degrees(jnp.sqrt(jnp.maximum(jnp.trace(cov_n, axis1=1, axis2=2), 0.0)))
+    # Var of the normal's direction: trace(J_n Cov_g J_nᵀ) = Σ_ab Cov_ab (J_nᵀ J_n)_ab.
+    g_ng = jax.lax.stop_gradient(g)
+    _, dndp, dndq = _normal_and_tangents(g_ng[:, 0], g_ng[:, 1])
+    m00 = jnp.sum(dndp * dndp, axis=-1)
+    m01 = jnp.sum(dndp * dndq, axis=-1)
+    m11 = jnp.sum(dndq * dndq, axis=-1)
+    var_n = cov[:, 0, 0] * m00 + 2.0 * cov[:, 0, 1] * m01 + cov[:, 1, 1] * m11
+    normal_std = jnp.degrees(jnp.sqrt(jnp.maximum(var_n, 0.0)))
     imax_std = jnp.sqrt(jnp.maximum(cov[:, 2, 2], 0.0)) if imax is None else jnp.zeros_like(normal_std)
     ambiguous = ambiguous | (ident < opts["identifiability_tol"])
 
