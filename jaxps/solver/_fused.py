@@ -251,6 +251,17 @@ def evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min):
     return s, 0.5 * sum(x * x for x in e)
 
 
+def candidate_costs(rmap, lights, images, sw, imax, cands):
+    """Costs of the reduced problem at each candidate gradient in the list ``cands`` (of
+    ``(N, 2)``), a list of ``(N,)`` (``images, sw (N, K)``; ``imax (N,)`` or None): one
+    struct-of-arrays evaluation per candidate."""
+    dtype = images.dtype
+    s_min = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
+    sw_t = materialize(sw.T)
+    wi = materialize([sw_t[l] * images[:, l] for l in range(lights.shape[0])])
+    return [evaluate_cost(rmap, lights, c[:, 0], c[:, 1], wi, sw_t, imax, s_min)[1] for c in cands]
+
+
 def _paired_sums(pairs):
     """``[(Σ x y, Σ u v), ...]`` over lights, each pair computed in one loop over the
     pixels: XLA:CPU gives every output array its own loop, which re-reads all the

@@ -48,7 +48,7 @@ from ..reflectance import AbstractReflectanceMap
 from ._backends import jaxopt_solve, optimistix_solve
 from ._fused import fused_lm
 from ._fused import gram as fused_gram
-from ._fused import rowsum, _normal_and_tangents
+from ._fused import _normal_and_tangents, candidate_costs, rowsum
 from ._implicit import implicit_solution
 from ._lambertian import adjugate3_sym, solve3x3_sym
 from ._problem import model, normal_of
@@ -103,23 +103,31 @@ class SolveResult(eqx.Module):
 
 
 def _alt_starts(g, dtype):
-    """Alternative starting gradients around a solution ``g (N, 2)``: ``(N, C, 2)``.
+    """Alternative starting gradients around solutions ``g (N, 2)``: a list of C ``(N, 2)``.
 
-    Same azimuth with the zenith moved by ±10°, ±20°, ±30°, and five fixed directions.
+    Same azimuth with the zenith moved by ±10°, ±20°, ±30°, and five fixed directions
+    (zenith 45° at azimuths 0°, 90°, 180°, 270°, and the camera axis).
     """
     n = jax.vmap(normal_of)(g)
-    theta = jnp.arctan2(jnp.linalg.norm(n[:, :2], axis=1), n[:, 2])
+    theta = jnp.arctan2(jnp.sqrt(n[:, 0] ** 2 + n[:, 1] ** 2), n[:, 2])
     phi = jnp.arctan2(n[:, 1], n[:, 0])
-    offs = jnp.deg2rad(jnp.asarray([-30.0, -20.0, -10.0, 10.0, 20.0, 30.0], dtype))
-    zen = jnp.clip(theta[:, None] + offs[None, :], 0.0, jnp.deg2rad(75.0))
-    t = jnp.tan(zen)
-    same_az = jnp.stack([-t * jnp.cos(phi)[:, None], -t * jnp.sin(phi)[:, None]], axis=-1)
-    fixed_az = jnp.deg2rad(jnp.asarray([0.0, 90.0, 180.0, 270.0], dtype))
-    tf = jnp.tan(jnp.deg2rad(jnp.asarray(45.0, dtype)))
-    fixed = jnp.stack([-tf * jnp.cos(fixed_az), -tf * jnp.sin(fixed_az)], axis=-1)
-    fixed = jnp.concatenate([fixed, jnp.zeros((1, 2), dtype)], axis=0)
-    fixed = jnp.broadcast_to(fixed[None], (g.shape[0],) + fixed.shape)
-    return jnp.concatenate([same_az, fixed], axis=1)
+    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
+    out = []
+    for off in (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0):
+        t = jnp.tan(jnp.clip(theta + np.deg2rad(off), 0.0, np.deg2rad(75.0)))
+        out.append(jnp.stack([-t * cphi, -t * sphi], axis=-1))
+    tf = np.tan(np.deg2rad(45.0))
+    for az in (0.0, 90.0, 180.0, 270.0):
+        fixed = jnp.asarray([-tf * np.cos(np.deg2rad(az)), -tf * np.sin(np.deg2rad(az))], dtype)
+        out.append(jnp.broadcast_to(fixed, g.shape))
+    out.append(jnp.zeros_like(g))
+    return out
+
+
+def _cos_between(a, b):
+    """Cosine of the angle between unit vectors ``a, b (..., 3)``, written elementwise (the
+    axis reduction ran as a slow single-threaded library call)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def _reduced_cost(rmap, lights, g, images, sw, imax):
@@ -259,11 +267,11 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
 
         return jax.lax.fori_loop(0, n_blocks, body, carry)
 
-    def run_on(gi, valid, starts, steps):
+    def run_on(gi, valid, starts, steps, stop=0):
         sw_i = sw[gi] * valid[:, None]
         return _run_backend(
             backend, rmap, lights, images[gi], sw_i, None if imax is None else imax[gi],
-            starts, opts, steps, stop_at=0 if fused else None,
+            starts, opts, steps, stop_at=stop if fused else None,
         )
 
     def merged(st, idx, take, new):
@@ -315,39 +323,65 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
         n_first = jax.vmap(normal_of)(g_first)
         eps_rel = 1e-10 if dtype == jnp.float64 else 1e-5
 
-        def restart(c, idx, valid, gi):
-            st, amb, rst = c
-            cands = _alt_starts(g_first[gi], dtype)  # (B, C, 2)
-            n_c = jax.vmap(jax.vmap(normal_of))(cands)
-            far = angular_error_deg(n_c, n_first[gi][:, None, :]) > opts["restart_min_angle_deg"]
-            im_i, sw_i = images[gi], sw[gi]
-            if imax is None:
-                cc = jax.vmap(
-                    lambda gs, im, w: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, None))(gs)
-                )(cands, im_i, sw_i)
-            else:
-                cc = jax.vmap(
-                    lambda gs, im, w, m: jax.vmap(lambda gg: _reduced_cost(rmap, lights, gg, im, w, m))(gs)
-                )(cands, im_i, sw_i, imax[gi])
-            cc = jnp.where(far & jnp.isfinite(cc), cc, jnp.inf)
-            best = jnp.argmin(cc, axis=1)
-            g_alt0 = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
-            g2, s2, cost2, done2, iters2 = run_on(gi, valid, g_alt0, n_iter + opts["refine_steps"])
-            cost1 = cost_first[gi]
-            # Costs closer than float resolution are ties: keep the first solution then.
-            tie = 0.5 * nobs[gi] * eps_rel**2 * scale[gi]
-            better = valid & jnp.isfinite(cost2) & (cost2 < cost1 * (1.0 - 1e-3) - tie)
-            c_best = jnp.minimum(cost1, cost2)
-            c_other = jnp.maximum(cost1, cost2)
-            both_fit = c_other <= jnp.maximum(2.0 * c_best, floor[gi])
-            apart = angular_error_deg(jax.vmap(normal_of)(g2), n_first[gi]) > opts["ambiguity_angle_deg"]
-            amb_i = valid & both_fit & apart & done_first[gi] & done2
-            amb = amb.at[idx].set(amb_i, mode="drop")
-            rst = rst.at[idx].set(better & apart, mode="drop")
-            st = merged(st, idx, better, dict(g=g2, s=s2, cost=cost2, done=done2, iters=iters2))
-            return st, amb, rst
+        whole = size == npx and fused and opts["refine"]
 
-        state, ambiguous, restarted = for_blocks(sel, size, (state, ambiguous, restarted), restart)
+        def second(alt, idx, valid, gi):
+            """The second start of the selected pixels: the best far-away candidate, then LM.
+            On the whole chunk (K ≤ 4) this pass stops like the first one, and its
+            stragglers are refined in blocks below."""
+            # The cheapest candidate at least restart_min_angle_deg from the first solution
+            # (candidates unrolled: struct-of-arrays costs, a running minimum).
+            n1 = n_first[gi]
+            min_cos = np.cos(np.deg2rad(opts["restart_min_angle_deg"]))
+            im_i, sw_i = images[gi], sw[gi]
+            imax_i = None if imax is None else imax[gi]
+            best_c = jnp.full(gi.shape, jnp.inf, dtype)
+            g_alt0 = g_first[gi]
+            cands = _alt_starts(g_first[gi], dtype)
+            costs = candidate_costs(rmap, lights, im_i, sw_i, imax_i, cands)
+            for cand, cc in zip(cands, costs):
+                far = _cos_between(jax.vmap(normal_of)(cand), n1) < min_cos
+                cc = jnp.where(far & jnp.isfinite(cc), cc, jnp.inf)
+                take = cc < best_c
+                best_c = jnp.where(take, cc, best_c)
+                g_alt0 = jnp.where(take[:, None], cand, g_alt0)
+            if whole:
+                out = run_on(gi, valid, g_alt0, n_iter, stop_at)
+            else:
+                out = run_on(gi, valid, g_alt0, n_iter + opts["refine_steps"])
+            g2, s2, cost2, done2, iters2 = out
+            return merged(alt, idx, valid, dict(g=g2, s=s2, cost=cost2, done=done2, iters=iters2))
+
+        alt = dict(
+            g=jnp.zeros_like(g_first), s=jnp.zeros_like(state["s"]), cost=jnp.full_like(cost_first, jnp.inf),
+            done=jnp.zeros(npx, bool), iters=jnp.zeros(npx, jnp.int32),
+        )
+        alt = for_blocks(sel, size, alt, second)
+        if whole:
+
+            def refine_alt(st, idx, valid, gi):
+                g2, s2, c2, d2, it2 = run_on(gi, valid, st["g"][gi], opts["refine_steps"])
+                take = valid & jnp.isfinite(c2)
+                return merged(st, idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + st["iters"][gi]))
+
+            alt = for_blocks(sel & ~alt["done"], block, alt, refine_alt)
+
+        # Compare the two solutions of every selected pixel (elementwise over the chunk).
+        cost1, cost2 = cost_first, alt["cost"]
+        # Costs closer than float resolution are ties: keep the first solution then.
+        tie = 0.5 * nobs * eps_rel**2 * scale
+        better = sel & jnp.isfinite(cost2) & (cost2 < cost1 * (1.0 - 1e-3) - tie)
+        c_best = jnp.minimum(cost1, cost2)
+        c_other = jnp.maximum(cost1, cost2)
+        both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
+        apart = _cos_between(jax.vmap(normal_of)(alt["g"]), n_first) < np.cos(np.deg2rad(opts["ambiguity_angle_deg"]))
+        ambiguous = sel & both_fit & apart & done_first & alt["done"]
+        restarted = better & apart
+        t = better[:, None]
+        state = dict(
+            g=jnp.where(t, alt["g"], state["g"]),
+            **{k_: jnp.where(better, alt[k_], state[k_]) for k_ in ("s", "cost", "done", "iters")},
+        )
 
     g, s, cost, done, iters = (state[k_] for k_ in ("g", "s", "cost", "done", "iters"))
 
