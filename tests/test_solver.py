@@ -372,3 +372,21 @@ def test_solve_under_jit_and_vmap_free_grad(rig8):
     f = eqx.filter_jit(lambda im, m: jaxps.solve(im, rig8, m, multistart=False).normals)
     out = f(images, rmap)
     assert np.max(np.asarray(angular_error_deg(out, normals))) < 0.05
+
+
+def test_noisy_three_light_normalized_sphere_converges():
+    """3 lights, I_max known, 0.5 % noise (the demo's setting): with one degree of freedom
+    the residual says nothing about the noise, so the statistical step test must not stop
+    pixels early (it did once: rms 5.5° instead of 1.2°)."""
+    surf = jaxps.surfaces.sphere(64)
+    lights = jaxps.lights.from_angles(25.0, [0.0, 120.0, -120.0])
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(
+        surf.normals, lights, rmap, 1.0, mask=surf.mask, noise_std=0.005,
+        key=jax.random.key(0), saturation=2.0, bit_depth=16,
+    )
+    res = jaxps.solve(images, lights, rmap, imax=1.0, mask=surf.mask, multistart=False)
+    solvable = np.asarray(res.n_used) >= 3
+    err = np.asarray(angular_error_deg(res.normals, surf.normals))[solvable]
+    assert np.sqrt(np.mean(err**2)) < 1.5
+    assert np.percentile(err, 90) < 1.6

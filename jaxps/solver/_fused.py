@@ -355,7 +355,11 @@ def fused_lm(
     n = g0.shape[0]
     scale = rowsum(images * images * sw * sw) + tiny
     n_par = 3 if imax is None else 2
-    sigma2_factor = 2.0 / jnp.maximum(rowsum(sw * sw) - n_par, 1.0)
+    dof = rowsum(sw * sw) - n_par
+    # The statistical test needs a residual that estimates the noise: with fewer than 4
+    # degrees of freedom (e.g. 3 lights) it would stop pixels that are still far from
+    # their minimum, so it is off there (sigma2_factor = 0).
+    sigma2_factor = jnp.where(dof >= 4, 2.0 / jnp.maximum(dof, 1.0), 0.0)
     floor = cost_floor * scale
 
     def body(it, st):

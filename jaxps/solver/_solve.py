@@ -627,7 +627,9 @@ def solve(
       less than this many of its own standard deviations ($\sigma^2 (J^\top J)^{-1}$ from
       the residual): noisy pixels stop once they move far less than their uncertainty
       (default 0.05 in float32; 0, i.e. off, in float64, where full convergence is wanted,
-      e.g. for gradients compared with finite differences). Fused backend only.
+      e.g. for gradients compared with finite differences). Used only where the pixel has
+      at least 4 degrees of freedom (usable lights minus unknowns), so that the residual
+      estimates the noise. Fused backend only.
     - ``ambiguity_angle_deg``, ``ambiguity_rtol``, ``identifiability_tol``: the ambiguity
       test (see the module docs).
     - ``loss``: ``"l2"`` (default), or a robust ``"huber"`` / ``"cauchy"`` loss against
