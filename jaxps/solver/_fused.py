@@ -73,8 +73,8 @@ class LMState(NamedTuple):
 
 
 def materialize(tree):
-    """Force XLA:CPU to compute the floating array leaves of ``tree`` once and store them
-    (other leaves pass through).
+    """Force XLA:CPU to compute the floating (real or complex) array leaves of ``tree`` once
+    and store them (other leaves pass through).
 
     A conditional boundary stops XLA from fusing (and so recomputing) the producer into
     every consumer. Both branches return the same values (``-(-v)`` keeps the simplifier
@@ -82,11 +82,11 @@ def materialize(tree):
     Must be applied outside ``vmap`` (under ``vmap`` the conditional becomes a select).
     """
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    sel = [i for i, v in enumerate(leaves) if jnp.ndim(v) >= 1 and jnp.issubdtype(jnp.result_type(v), jnp.floating)]
+    sel = [i for i, v in enumerate(leaves) if jnp.ndim(v) >= 1 and jnp.issubdtype(jnp.result_type(v), jnp.inexact)]
     if not sel:
         return tree
     vals = [leaves[i] for i in sel]
-    pred = vals[0].reshape(-1)[0] > -jnp.inf
+    pred = jnp.real(vals[0].reshape(-1)[0]) > -jnp.inf
     vals = jax.lax.cond(pred, lambda t: t, lambda t: [-(-v) for v in t], vals)
     for i, v in zip(sel, vals):
         leaves[i] = v
@@ -108,11 +108,6 @@ def _normal_and_tangents(p, q):
     dndp = jnp.stack([-(1.0 + q * q) * inv3, p * q * inv3, -p * inv3], axis=-1)
     dndq = jnp.stack([p * q * inv3, -(1.0 + p * p) * inv3, -q * inv3], axis=-1)
     return n, dndp, dndq
-
-
-def _dot(vs, c):
-    """``vs (N, 3) · c (3,)`` written elementwise (a dot would be a library call)."""
-    return vs[:, 0] * c[0] + vs[:, 1] * c[1] + vs[:, 2] * c[2]
 
 
 def _lobe_form(rmap):
@@ -155,7 +150,7 @@ def _mlobed_stacked(form, lights, p, q, sw_t, partials=True):
             continue
         phi, dphi = jax.jvp(lobe.profile, (x,), (jnp.ones_like(x),))
         if not isinstance(lobe, NormalLobe):  # max(x, 0) is cheaper to recompute
-            (z,) = materialize_complex([jax.lax.complex(phi, dphi)])  # one loop for both
+            (z,) = materialize([jax.lax.complex(phi, dphi)])  # one loop for both
             phi, dphi = jnp.real(z), jnp.imag(z)
         total = total + lobe.albedo * phi
         dp = dp + lobe.albedo * dphi * _rows_dot(dirs, dndp)
@@ -165,7 +160,7 @@ def _mlobed_stacked(form, lights, p, q, sw_t, partials=True):
     if not partials:
         return materialize(r)
     # R and ∂R/∂p share a loop as one complex array (see _paired_sums).
-    (z,) = materialize_complex([jax.lax.complex(r, jnp.where(lit, dp, 0.0) * w)])
+    (z,) = materialize([jax.lax.complex(r, jnp.where(lit, dp, 0.0) * w)])
     return jnp.real(z), jnp.imag(z), materialize(jnp.where(lit, dq, 0.0) * w)
 
 
@@ -202,7 +197,7 @@ def _model_and_partials(rmap, lights, p, q, sw_t=None):
     if sw_t is not None:
         rs, dps, dqs = ([sw_t[l] * v[l] for l in range(len(v))] for v in (rs, dps, dqs))
     # R and ∂R/∂p share a loop as one complex array (see _paired_sums).
-    zs = materialize_complex([jax.lax.complex(r, d) for r, d in zip(rs, dps)])
+    zs = materialize([jax.lax.complex(r, d) for r, d in zip(rs, dps)])
     return [jnp.real(z) for z in zs], [jnp.imag(z) for z in zs], materialize(dqs)
 
 
@@ -231,14 +226,13 @@ def gram(rmap, lights, g, sw, s, with_scale: bool):
 def evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min):
     """``(s, cost)``, each ``(N,)``, at gradients ``(p, q)`` (model values only); ``wi`` the
     weighted images (K ``(N,)``), ``sw_t (K, N)`` the weights."""
-    inv = jax.lax.rsqrt(1.0 + p * p + q * q)
-    n = jnp.stack([-p * inv, -q * inv, inv], axis=-1)
     k = lights.shape[0]
     form = _lobe_form(rmap)
     if form is not None:
         r_all = _mlobed_stacked(form, lights, p, q, sw_t, partials=False)
         rw = [r_all[l] for l in range(k)]
     else:
+        n = _normal_and_tangents(p, q)[0]
         rw = materialize([sw_t[l] * jax.vmap(lambda nv, light=lights[l]: rmap(light, nv))(n) for l in range(k)])
     if imax is None:
         ((rr, ri),) = _paired_sums([((rw, rw), (rw, wi))])
@@ -251,14 +245,21 @@ def evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min):
     return s, 0.5 * sum(x * x for x in e)
 
 
+def _weighted_rows(images, sw):
+    """``(wi, sw_t, s_min)``: the weighted images as K rows, the weights ``(K, N)`` (both
+    stored once: left to fusion, the transpose is re-read strided from the ``(N, K)``
+    input inside every per-light loop) and the lower bound on I_max."""
+    dtype = images.dtype
+    sw_t = materialize(sw.T)
+    wi = materialize([sw_t[l] * images[:, l] for l in range(images.shape[1])])
+    return wi, sw_t, jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
+
+
 def candidate_costs(rmap, lights, images, sw, imax, cands):
     """Costs of the reduced problem at each candidate gradient in the list ``cands`` (of
     ``(N, 2)``), a list of ``(N,)`` (``images, sw (N, K)``; ``imax (N,)`` or None): one
     struct-of-arrays evaluation per candidate."""
-    dtype = images.dtype
-    s_min = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
-    sw_t = materialize(sw.T)
-    wi = materialize([sw_t[l] * images[:, l] for l in range(lights.shape[0])])
+    wi, sw_t, s_min = _weighted_rows(images, sw)
     return [evaluate_cost(rmap, lights, c[:, 0], c[:, 1], wi, sw_t, imax, s_min)[1] for c in cands]
 
 
@@ -267,16 +268,10 @@ def _paired_sums(pairs):
     pixels: XLA:CPU gives every output array its own loop, which re-reads all the
     per-light inputs, so two sums share a loop as the real and imaginary part of one
     complex array (half the memory traffic)."""
-    packed = materialize_complex(
+    packed = materialize(
         [jax.lax.complex(sum(x * y for x, y in zip(*xy)), sum(u * v for u, v in zip(*uv))) for xy, uv in pairs]
     )
     return [(jnp.real(z), jnp.imag(z)) for z in packed]
-
-
-def materialize_complex(zs):
-    """[`materialize`][] for complex arrays."""
-    pred = jnp.real(zs[0]).reshape(-1)[0] > -jnp.inf
-    return jax.lax.cond(pred, lambda t: t, lambda t: [-(-z) for z in t], zs)
 
 
 def evaluate(rmap, lights, p, q, wi, sw_t, imax, s_min):
@@ -335,16 +330,11 @@ def fused_lm(
     deviations of the normal) bound a negligible step. Returns the final [`LMState`][].
     """
     dtype = images.dtype
-    s_min = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
     tiny = jnp.finfo(dtype).tiny
     cost_floor = jnp.asarray(jnp.finfo(dtype).eps, dtype) ** 2
     if ftol is None:
         ftol = 1e-10 if dtype == jnp.float64 else 1e-5
-    # (K, N) rows, stored once: left to fusion, the transpose is re-read strided from the
-    # (N, K) input inside every per-light loop of every iteration.
-    # The weighted images are loop-invariant: stored once as K rows.
-    sw_t = materialize(sw.T)
-    wi = materialize([sw_t[l] * images[:, l] for l in range(lights.shape[0])])
+    wi, sw_t, s_min = _weighted_rows(images, sw)  # loop-invariant
 
     def full(p, q):
         return materialize(evaluate(rmap, lights, p, q, wi, sw_t, imax, s_min))

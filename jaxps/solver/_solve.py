@@ -283,17 +283,18 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             out[k_] = cur.at[idx].set(jnp.where(t, v, old), mode="drop")
         return out
 
+    def refine(st, idx, valid, gi):
+        """Continue the pixels of one block from where ``st`` left them."""
+        g2, s2, c2, d2, it2 = run_on(gi, valid, st["g"][gi], opts["refine_steps"])
+        # The refinement starts where the previous pass stopped and LM never increases the
+        # cost, so its result is taken (a cost comparison would hinge on rounding: the
+        # same point evaluated in a differently sized loop can differ in the last bit).
+        take = valid & jnp.isfinite(c2)
+        return merged(st, idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + st["iters"][gi]))
+
     if opts["refine"] and fused:
         # Stragglers (not converged when the first pass stopped) continue on their own, so
         # the whole image does not pay for the slowest pixels (cf. a vmapped while_loop).
-        def refine(st, idx, valid, gi):
-            g2, s2, c2, d2, it2 = run_on(gi, valid, st["g"][gi], opts["refine_steps"])
-            # The refinement starts where the first pass stopped and LM never increases the
-            # cost, so its result is taken (a cost comparison would hinge on rounding: the
-            # same point evaluated in a differently sized loop can differ in the last bit).
-            take = valid & jnp.isfinite(c2)
-            return merged(st, idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + st["iters"][gi]))
-
         state = for_blocks(active & ~state["done"], block, state, refine)
 
     restarted = jnp.zeros(npx, bool)
@@ -358,13 +359,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
         )
         alt = for_blocks(sel, size, alt, second)
         if whole:
-
-            def refine_alt(st, idx, valid, gi):
-                g2, s2, c2, d2, it2 = run_on(gi, valid, st["g"][gi], opts["refine_steps"])
-                take = valid & jnp.isfinite(c2)
-                return merged(st, idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + st["iters"][gi]))
-
-            alt = for_blocks(sel & ~alt["done"], block, alt, refine_alt)
+            alt = for_blocks(sel & ~alt["done"], block, alt, refine)
 
         # Compare the two solutions of every selected pixel (elementwise over the chunk).
         cost1, cost2 = cost_first, alt["cost"]
