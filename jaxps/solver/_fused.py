@@ -93,10 +93,10 @@ def materialize(tree):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-def rowsum(x):
-    """``Σ_l x[:, l]`` of an ``(N, K)`` array, unrolled over the K columns: an elementwise
-    loop over the pixels on all cores (the axis-1 reduction ran single-threaded)."""
-    return sum(x[:, l] for l in range(x.shape[1]))
+def lightsum(x):
+    """``Σ_l x[l]`` of a ``(K, N)`` array, unrolled over the K lights: one elementwise loop
+    over the pixels (XLA's reductions of such arrays ran single-threaded)."""
+    return sum(x[l] for l in range(x.shape[0]))
 
 
 def _normal_and_tangents(p, q):
@@ -201,31 +201,25 @@ def _model_and_partials(rmap, lights, p, q, sw_t=None):
     return [jnp.real(z) for z in zs], [jnp.imag(z) for z in zs], materialize(dqs)
 
 
-def gram(rmap, lights, g, sw, s, with_scale: bool):
-    r"""Gauss–Newton matrix $J^\top J$ of the full problem at gradients ``g (N, 2)``:
-    ``(N, 3, 3)`` for the unknowns $(p, q, s)$ (``with_scale``) or ``(N, 2, 2)`` for $(p, q)$,
-    with $J_l = (s\,\partial R_l/\partial p,\ s\,\partial R_l/\partial q,\ R_l)$ weighted
-    by ``sw (N, K)``; ``s (N,)``. Elementwise over pixels (struct of arrays)."""
-    rs, dps, dqs = _model_and_partials(rmap, lights, g[:, 0], g[:, 1])
-    k = lights.shape[0]
-    sw_t = sw.T
-    jp = [s * sw_t[l] * dps[l] for l in range(k)]
-    jq = [s * sw_t[l] * dqs[l] for l in range(k)]
-
-    def ssum(xs, ys):
-        return sum(x * y for x, y in zip(xs, ys))
-
-    a, b, c = ssum(jp, jp), ssum(jp, jq), ssum(jq, jq)
+def gram(rmap, lights, p, q, sw, s, with_scale: bool):
+    r"""Entries of the Gauss–Newton matrix $J^\top J$ of the full problem at gradients
+    ``(p, q)``, each ``(N,)``: ``(a, b, c)`` of $[[a, b], [b, c]]$ for the unknowns $(p, q)$,
+    or with ``with_scale`` ``(a, b, c, d, e, f)`` of $[[a, b, d], [b, c, e], [d, e, f]]$ for
+    $(p, q, s)$; $J_l = w_l\,(s\,\partial R_l/\partial p,\ s\,\partial R_l/\partial q,\ R_l)$
+    with the weights ``sw (K, N)``, ``s (N,)``. Elementwise over the pixels."""
+    rs, dps, dqs = _model_and_partials(rmap, lights, p, q, sw)
+    jp = [s * d for d in dps]
+    jq = [s * d for d in dqs]
     if not with_scale:
-        return jnp.stack([jnp.stack([a, b], -1), jnp.stack([b, c], -1)], -2)
-    jr = [sw_t[l] * rs[l] for l in range(k)]
-    d, e, f = ssum(jp, jr), ssum(jq, jr), ssum(jr, jr)
-    return jnp.stack([jnp.stack([a, b, d], -1), jnp.stack([b, c, e], -1), jnp.stack([d, e, f], -1)], -2)
+        ((a, b),) = _paired_sums([((jp, jp), (jp, jq))])
+        return a, b, materialize(sum(x * x for x in jq))
+    (a, b), (c, d), (e, f) = _paired_sums([((jp, jp), (jp, jq)), ((jq, jq), (jp, rs)), ((jq, rs), (rs, rs))])
+    return a, b, c, d, e, f
 
 
 def evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min):
     """``(s, cost)``, each ``(N,)``, at gradients ``(p, q)`` (model values only); ``wi`` the
-    weighted images (K ``(N,)``), ``sw_t (K, N)`` the weights."""
+    weighted images ``(K, N)``, ``sw_t (K, N)`` the weights."""
     k = lights.shape[0]
     form = _lobe_form(rmap)
     if form is not None:
@@ -246,21 +240,19 @@ def evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min):
 
 
 def _weighted_rows(images, sw):
-    """``(wi, sw_t, s_min)``: the weighted images as K rows, the weights ``(K, N)`` (both
-    stored once: left to fusion, the transpose is re-read strided from the ``(N, K)``
-    input inside every per-light loop) and the lower bound on I_max."""
+    """``(wi, sw, s_min)``: the weighted images ``(K, N)`` (stored once), the weights and
+    the lower bound on I_max; ``images, sw (K, N)``."""
     dtype = images.dtype
-    sw_t = materialize(sw.T)
-    wi = materialize([sw_t[l] * images[:, l] for l in range(images.shape[1])])
-    return wi, sw_t, jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
+    wi = materialize(sw * images)
+    return wi, sw, jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
 
 
 def candidate_costs(rmap, lights, images, sw, imax, cands):
     """Costs of the reduced problem at each candidate gradient in the list ``cands`` (of
-    ``(N, 2)``), a list of ``(N,)`` (``images, sw (N, K)``; ``imax (N,)`` or None): one
-    struct-of-arrays evaluation per candidate."""
+    ``(p, q)`` pairs of ``(N,)``), a list of ``(N,)`` (``images, sw (K, N)``; ``imax (N,)``
+    or None): one struct-of-arrays evaluation per candidate."""
     wi, sw_t, s_min = _weighted_rows(images, sw)
-    return [evaluate_cost(rmap, lights, c[:, 0], c[:, 1], wi, sw_t, imax, s_min)[1] for c in cands]
+    return [evaluate_cost(rmap, lights, cp, cq, wi, sw_t, imax, s_min)[1] for cp, cq in cands]
 
 
 def _paired_sums(pairs):
@@ -278,7 +270,7 @@ def evaluate(rmap, lights, p, q, wi, sw_t, imax, s_min):
     r"""``(s, cost, a, b, c, g0, g1)``, each ``(N,)``, at gradients ``(p, q)``: the cost,
     $J^\top J = [[a, b], [b, c]]$ and $J^\top e = (g_0, g_1)$ of the reduced problem.
 
-    ``wi``: the weighted images, a list of K ``(N,)``; ``sw_t (K, N)`` the weights;
+    ``wi``: the weighted images ``(K, N)``; ``sw_t (K, N)`` the weights;
     ``imax (N,)`` or ``None`` (eq. 16, variable projection).
     """
     rw, dpw, dqw = _model_and_partials(rmap, lights, p, q, sw_t)
@@ -311,7 +303,8 @@ def fused_lm(
     images,
     sw,
     imax,
-    g0,
+    p0,
+    q0,
     *,
     n_iter,
     max_rotation: float = 0.2,
@@ -323,8 +316,8 @@ def fused_lm(
 ) -> LMState:
     """Run ``n_iter`` LM iterations on all pixels.
 
-    **Arguments:** ``images (N, K)``, ``sw (N, K)`` square-root weights, ``imax (N,)`` or
-    ``None`` (eq. 16), ``g0 (N, 2)`` starting gradients; ``n_iter`` may be traced. With
+    **Arguments:** ``images (K, N)``, ``sw (K, N)`` square-root weights, ``imax (N,)`` or
+    ``None`` (eq. 16), ``p0, q0 (N,)`` the starting gradients; ``n_iter`` may be traced. With
     ``stop_at`` (an int, may be traced) the loop ends as soon as at most that many pixels
     are unconverged (0: when all have converged). ``xtol`` (radians) and ``stol`` (standard
     deviations of the normal) bound a negligible step. Returns the final [`LMState`][].
@@ -342,10 +335,10 @@ def fused_lm(
     def cost_at(p, q):
         return evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min)
 
-    n = g0.shape[0]
-    scale = rowsum(images * images * sw * sw) + tiny
+    n = p0.shape[0]
+    scale = lightsum(wi * wi) + tiny
     n_par = 3 if imax is None else 2
-    dof = rowsum(sw * sw) - n_par
+    dof = lightsum(sw * sw) - n_par
     # The statistical test needs a residual that estimates the noise: with fewer than 4
     # degrees of freedom (e.g. 3 lights) it would stop pixels that are still far from
     # their minimum, so it is off there (sigma2_factor = 0).
@@ -394,7 +387,7 @@ def fused_lm(
             jnp.where(done, iters, it + 1).astype(jnp.int32),
         )
 
-    state = (g0[:, 0], g0[:, 1], jnp.full((n,), lam0, dtype), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32))
+    state = (p0, q0, jnp.full((n,), lam0, dtype), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32))
     if stop_at is None:
         p, q, lam, done, iters = jax.lax.fori_loop(0, n_iter, body, state)[:5]
     else:

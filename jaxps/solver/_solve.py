@@ -33,6 +33,8 @@ by unrolling iterations, whenever ``solve`` is called under a JAX transformation
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from collections.abc import Callable
 
@@ -48,10 +50,9 @@ from ..reflectance import AbstractReflectanceMap
 from ._backends import jaxopt_solve, optimistix_solve
 from ._fused import fused_lm
 from ._fused import gram as fused_gram
-from ._fused import _normal_and_tangents, candidate_costs, rowsum
+from ._fused import candidate_costs, lightsum
 from ._implicit import implicit_solution
-from ._lambertian import adjugate3_sym, solve3x3_sym
-from ._problem import model, normal_of
+from ._problem import model
 from ._status import Status, status_counts
 
 __all__ = ["solve", "SolveResult"]
@@ -102,32 +103,53 @@ class SolveResult(eqx.Module):
 # ----------------------------------------------------------------------------- core (pure JAX)
 
 
-def _alt_starts(g, dtype):
-    """Alternative starting gradients around solutions ``g (N, 2)``: a list of C ``(N, 2)``.
+def _normal_soa(p, q):
+    """Unit normal ``(n_x, n_y, n_z)`` of gradients ``p, q (N,)``, as three ``(N,)``."""
+    inv = jax.lax.rsqrt(1.0 + p * p + q * q)
+    return -p * inv, -q * inv, inv
 
-    Same azimuth with the zenith moved by ±10°, ±20°, ±30°, and five fixed directions
-    (zenith 45° at azimuths 0°, 90°, 180°, 270°, and the camera axis).
+
+def _dot3(a, b):
+    """``a · b`` of vectors given as component triples of ``(N,)`` (elementwise: an axis
+    reduction ran as a slow single-threaded library call)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _alt_starts(p, q, dtype):
+    r"""Alternative starting gradients around the solutions ``p, q (N,)``: a list of C
+    ``(p, q)`` pairs.
+
+    Same azimuth with the zenith moved by ±10°, ±20°, ±30° (clipped to [0°, 75°]), and five
+    fixed directions (zenith 45° at azimuths 0°, 90°, 180°, 270°, and the camera axis).
+    Written without inverse trigonometric functions: $|g| = \tan\theta$ and
+    $\tan(\theta + \delta) = (\tan\theta + \tan\delta)/(1 - \tan\theta\tan\delta)$.
+    (XLA:CPU's vectorised ``atan`` crashed when compiled with 512-bit vectors.)
     """
-    n = jax.vmap(normal_of)(g)
-    theta = jnp.arctan2(jnp.sqrt(n[:, 0] ** 2 + n[:, 1] ** 2), n[:, 2])
-    phi = jnp.arctan2(n[:, 1], n[:, 0])
-    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
+    t = jnp.sqrt(p * p + q * q)  # tan(zenith)
+    pos = t > 0
+    inv_t = jnp.where(pos, 1.0 / jnp.where(pos, t, 1.0), 0.0)
+    # Unit vector along g (the normal's azimuth + 180°); azimuth 0 at the camera axis.
+    up, uq = jnp.where(pos, p * inv_t, -1.0), q * inv_t
+    t_max = np.tan(np.deg2rad(75.0))
     out = []
     for off in (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0):
-        t = jnp.tan(jnp.clip(theta + np.deg2rad(off), 0.0, np.deg2rad(75.0)))
-        out.append(jnp.stack([-t * cphi, -t * sphi], axis=-1))
+        td = np.tan(np.deg2rad(off))
+        # θ + δ clipped to [0°, 75°]: below 0 where tan θ < -tan δ, above 75° where
+        # θ > 75° - δ (never for δ ≤ -15°, as θ < 90°).
+        tn = (t + td) / jnp.maximum(1.0 - t * td, 1e-30)
+        if off < 0:
+            tn = jnp.where(t <= -td, 0.0, tn)
+        if 75.0 - off < 90.0:
+            tn = jnp.where(t >= np.tan(np.deg2rad(75.0 - off)), t_max, tn)
+        tn = jnp.clip(tn, 0.0, t_max)
+        out.append((tn * up, tn * uq))
     tf = np.tan(np.deg2rad(45.0))
     for az in (0.0, 90.0, 180.0, 270.0):
-        fixed = jnp.asarray([-tf * np.cos(np.deg2rad(az)), -tf * np.sin(np.deg2rad(az))], dtype)
-        out.append(jnp.broadcast_to(fixed, g.shape))
-    out.append(jnp.zeros_like(g))
+        out.append(
+            (jnp.full_like(p, -tf * np.cos(np.deg2rad(az))), jnp.full_like(p, -tf * np.sin(np.deg2rad(az))))
+        )
+    out.append((jnp.zeros_like(p), jnp.zeros_like(p)))
     return out
-
-
-def _cos_between(a, b):
-    """Cosine of the angle between unit vectors ``a, b (..., 3)``, written elementwise (the
-    axis reduction ran as a slow single-threaded library call)."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def _reduced_cost(rmap, lights, g, images, sw, imax):
@@ -143,7 +165,9 @@ def _reduced_cost(rmap, lights, g, images, sw, imax):
     return 0.5 * jnp.sum(e * e)
 
 
-def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter, stop_at=None):
+def _run_backend(backend, rmap, lights, images, sw, imax, p0, q0, opts, n_iter, stop_at=None):
+    """One solver pass from ``(p0, q0)``; ``images, sw (K, N)``. Returns ``(p, q, s, cost,
+    done, iters)``, each ``(N,)``."""
     if backend == "fused":
         st = fused_lm(
             rmap,
@@ -151,14 +175,18 @@ def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter, stop
             images,
             sw,
             imax,
-            g0,
+            p0,
+            q0,
             n_iter=n_iter,
             max_rotation=opts["max_rotation"],
             xtol=opts["xtol"],
             stol=opts["xtol_std"],
             stop_at=stop_at,
         )
-        return st.g, st.s, st.cost, st.done, st.iters
+        return st.p, st.q, st.s, st.cost, st.done, st.iters
+    # The library backends are vmapped per pixel: rows are pixels.
+    images, sw = images.T, sw.T
+    g0 = jnp.stack([p0, q0], axis=1)
     s0 = jnp.ones(g0.shape[0], images.dtype)
     if imax is None:
         # Variable-projection start for I_max.
@@ -180,78 +208,106 @@ def _run_backend(backend, rmap, lights, images, sw, imax, g0, opts, n_iter, stop
         cost = jax.vmap(lambda gg, im, w: _reduced_cost(rmap, lights, gg, im, w, None))(g, images, sw)
     else:
         cost = jax.vmap(lambda gg, im, w, m: _reduced_cost(rmap, lights, gg, im, w, m))(g, images, sw, imax)
-    return g, s, cost, conv, steps.astype(jnp.int32)
+    return g[:, 0], g[:, 1], s, cost, conv, steps.astype(jnp.int32)
 
 
 def _lambertian_start(lights, images, sw):
+    """Starting gradients ``(p0, q0)`` from weighted Lambertian least squares;
+    ``images, sw (K, N)``."""
     w = sw * sw
     wi = w * images
     k = lights.shape[0]
     # Weighted normal equations m = Σ_l w_l l_l l_lᵀ, b = Σ_l w_l I_l l_l, unrolled over the
-    # lights (elementwise over the pixels; the einsums ran as single-threaded contractions).
-    m = jnp.stack(
-        [jnp.stack([sum(w[:, l] * lights[l, i] * lights[l, j] for l in range(k)) for j in range(3)], -1) for i in range(3)],
-        -2,
-    )
-    b = jnp.stack([sum(wi[:, l] * lights[l, i] for l in range(k)) for i in range(3)], -1)
-    nt, good = solve3x3_sym(m, b)
-    nt = jnp.where(good[:, None], nt, jnp.asarray([0.0, 0.0, 1.0], images.dtype))
-    # Keep the start visible and away from grazing (zenith <= ~80°).
-    nz = jnp.maximum(nt[:, 2], 0.18 * jnp.linalg.norm(nt[:, :2], axis=1) + 1e-12)
-    nt = nt.at[:, 2].set(nz)
-    return jnp.stack([-nt[:, 0] / nz, -nt[:, 1] / nz], axis=1)
+    # lights, solved by the adjugate: everything elementwise over the pixels (the einsums
+    # and stacked 3×3 systems ran as single-threaded contractions and strided copies).
+    def msum(i, j):
+        return sum(w[l] * lights[l, i] * lights[l, j] for l in range(k))
+
+    m00, m01, m02, m11, m12, m22 = msum(0, 0), msum(0, 1), msum(0, 2), msum(1, 1), msum(1, 2), msum(2, 2)
+    b0, b1, b2 = (sum(wi[l] * lights[l, i] for l in range(k)) for i in range(3))
+    c00 = m11 * m22 - m12 * m12
+    c01 = m02 * m12 - m01 * m22
+    c02 = m01 * m12 - m02 * m11
+    c11 = m00 * m22 - m02 * m02
+    c12 = m01 * m02 - m00 * m12
+    c22 = m00 * m11 - m01 * m01
+    det = m00 * c00 + m01 * c01 + m02 * c02
+    scale = (m00 + m11 + m22) / 3.0
+    good = jnp.abs(det) > 1e-6 * scale**3  # as solve3x3_sym
+    x0 = c00 * b0 + c01 * b1 + c02 * b2
+    x1 = c01 * b0 + c11 * b1 + c12 * b2
+    x2 = c02 * b0 + c12 * b1 + c22 * b2
+    # Only the direction matters (the 1/det scale cancels in p, q); where the system is
+    # singular, start at the camera axis. Keep the start visible and away from grazing
+    # (zenith <= ~80°).
+    sign = jnp.where(det < 0, -1.0, 1.0)
+    x0, x1, x2 = (jnp.where(good, sign * x, v) for x, v in ((x0, 0.0), (x1, 0.0), (x2, 1.0)))
+    nz = jnp.maximum(x2, 0.18 * jnp.sqrt(x0 * x0 + x1 * x1) + 1e-30)
+    return -x0 / nz, -x1 / nz
 
 
 #: Number of times the core has been traced (compiled); lets tests check that chunks reuse
 #: one compilation.
 TRACE_COUNT = 0
 
+import os as _os
+_CASCADE = tuple(int(x) for x in _os.environ.get("JX_CASCADE", "4,64").split(","))
 
-def _sym_inverse_det(m):
-    """Closed-form inverse and determinant of symmetric 2×2 or 3×3 matrices ``(N, d, d)``
-    (batched LAPACK is slow to compile and to run for such tiny systems). Singular
-    matrices give a zero inverse."""
-    d = m.shape[-1]
-    tiny = jnp.finfo(m.dtype).tiny
-    if d == 2:
-        a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+
+def _gauss_newton_summary(a, b, c, d=None, e=None, f=None):
+    """From the entries of the symmetric Gauss–Newton matrix ($[[a, b], [b, c]]$, or
+    $[[a, b, d], [b, c, e], [d, e, f]]$ with the scale), each ``(N,)``: the $(p, q)$ block
+    of its inverse ``(i00, i01, i11)``, the ``(s, s)`` entry ``i22`` (0 without the scale),
+    and the normalised determinant $\\det / \\prod \\mathrm{diag}$ in [0, 1]. Closed form
+    (adjugate); singular matrices give a zero inverse."""
+    dtype = a.dtype
+    tiny = jnp.finfo(dtype).tiny
+    if d is None:
         det = a * c - b * b
         good = det > tiny
         inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
-        inv = jnp.stack([jnp.stack([c, -b], -1), jnp.stack([-b, a], -1)], -2) * inv_det[:, None, None]
-        return inv, det
-    (c00, c01, c02, c11, c12, c22), det = adjugate3_sym(m)
-    good = det > tiny
-    inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
-    inv = jnp.stack(
-        [jnp.stack([c00, c01, c02], -1), jnp.stack([c01, c11, c12], -1), jnp.stack([c02, c12, c22], -1)],
-        -2,
-    ) * inv_det[:, None, None]
-    return inv, det
+        i00, i01, i11, i22 = c * inv_det, -b * inv_det, a * inv_det, jnp.zeros_like(a)
+        prod_diag = jnp.maximum(a, tiny) * jnp.maximum(c, tiny)
+    else:
+        c00 = c * f - e * e
+        c01 = d * e - b * f
+        c02 = b * e - c * d
+        det = a * c00 + b * c01 + d * c02
+        good = det > tiny
+        inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
+        i00, i01, i11, i22 = c00 * inv_det, c01 * inv_det, (a * f - d * d) * inv_det, (a * c - b * b) * inv_det
+        prod_diag = jnp.maximum(a, tiny) * jnp.maximum(c, tiny) * jnp.maximum(f, tiny)
+    ident = jnp.clip(det / prod_diag, 0.0, 1.0)
+    return (i00, i01, i11), i22, ident
 
 
 def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
-    """Solve ``N`` pixels. ``images, sw (N, K)``; ``imax (N,)`` or None; ``active (N,)``;
-    ``n_iter`` the (traced) iteration count of the fused backend."""
+    """Solve ``N`` pixels. ``images, sw (K, N)``; ``imax (N,)`` or None; ``active (N,)``;
+    ``n_iter`` the (traced) iteration count of the first pass of the fused backend."""
     global TRACE_COUNT
     TRACE_COUNT += 1
     dtype = images.dtype
     backend = opts["backend"]
-    g0 = _lambertian_start(lights, images, sw)
-    npx = g0.shape[0]
+    p0, q0 = _lambertian_start(lights, images, sw)
+    npx = p0.shape[0]
     fused = backend == "fused"
-    # Pixels are handed on to later passes in compacted blocks (a 64th of the chunk for the
-    # stragglers, a 128th for second starts): the first pass stops once at most two blocks'
-    # worth are still iterating. Small blocks keep the slowest pixels cheap.
+    # Pixels are handed on to later passes compacted, in a cascade: the first pass stops
+    # once at most a quarter of the chunk is still iterating; those pixels continue as one
+    # compacted quarter-size batch until at most a 64th is left, and that rest runs in
+    # blocks of a 64th until convergence (second starts: blocks of a 128th). The work is
+    # then about proportional to the pixels still iterating (cf. a vmapped while_loop,
+    # which runs every pixel to the slowest one), while the batches stay large enough to
+    # amortise the fixed cost of an iteration.
     def block_of(frac):
         return max(64, _round_up(npx // frac, 8)) if npx > 64 else npx
 
-    block = block_of(64)
-    stop_at = 2 * block if (fused and opts["refine"]) else None
-    g, s, cost, done, iters = _run_backend(
-        backend, rmap, lights, images, sw, imax, g0, opts, n_iter, stop_at=stop_at
+    cascade = sorted({block_of(f) for f in _CASCADE}, reverse=True)
+    stop_at = cascade[0] if (fused and opts["refine"]) else None
+    p, q, s, cost, done, iters = _run_backend(
+        backend, rmap, lights, images, sw, imax, p0, q0, opts, n_iter, stop_at=stop_at
     )
-    state = dict(g=g, s=s, cost=cost, done=done, iters=iters)
+    keys = ("p", "q", "s", "cost", "done", "iters")
+    state = dict(zip(keys, (p, q, s, cost, done, iters)))
 
     def for_blocks(sel, size, carry, fn):
         """Run ``fn(carry, idx, valid, gi) -> carry`` on the pixels where ``sel``, compacted
@@ -267,43 +323,55 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
 
         return jax.lax.fori_loop(0, n_blocks, body, carry)
 
-    def run_on(gi, valid, starts, steps, stop=0):
-        sw_i = sw[gi] * valid[:, None]
-        return _run_backend(
-            backend, rmap, lights, images[gi], sw_i, None if imax is None else imax[gi],
-            starts, opts, steps, stop_at=stop if fused else None,
-        )
+    def run_on(gi, valid, p_start, q_start, steps, stop=0):
+        sw_i = sw[:, gi] * valid[None, :]
+        return dict(zip(keys, _run_backend(
+            backend, rmap, lights, images[:, gi], sw_i, None if imax is None else imax[gi],
+            p_start, q_start, opts, steps, stop_at=stop if fused else None,
+        )))
 
     def merged(st, idx, take, new):
         out = dict(st)
         for k_, v in new.items():
             cur = st[k_]
             old = cur[jnp.minimum(idx, npx - 1)]
-            t = take.reshape(take.shape + (1,) * (v.ndim - 1))
-            out[k_] = cur.at[idx].set(jnp.where(t, v, old), mode="drop")
+            out[k_] = cur.at[idx].set(jnp.where(take, v, old), mode="drop")
         return out
 
-    def refine(st, idx, valid, gi):
-        """Continue the pixels of one block from where ``st`` left them."""
-        g2, s2, c2, d2, it2 = run_on(gi, valid, st["g"][gi], opts["refine_steps"])
-        # The refinement starts where the previous pass stopped and LM never increases the
-        # cost, so its result is taken (a cost comparison would hinge on rounding: the
-        # same point evaluated in a differently sized loop can differ in the last bit).
-        take = valid & jnp.isfinite(c2)
-        return merged(st, idx, take, dict(g=g2, s=s2, cost=c2, done=d2, iters=it2 + st["iters"][gi]))
+    budget = n_iter + opts["refine_steps"]  # iterations per pixel, all passes together
+
+    def refine_until(stop):
+        def refine(st, idx, valid, gi):
+            """Continue the pixels of one block from where ``st`` left them, until at most
+            ``stop`` of them are still iterating (or the iteration budget is spent)."""
+            spent = jnp.max(jnp.where(valid, st["iters"][gi], 0))
+            new = run_on(gi, valid, st["p"][gi], st["q"][gi], jnp.maximum(budget - spent, 0), stop)
+            new["iters"] = new["iters"] + st["iters"][gi]
+            # The refinement starts where the previous pass stopped and LM never increases
+            # the cost, so its result is taken (a cost comparison would hinge on rounding:
+            # the same point evaluated in a differently sized loop can differ in the last
+            # bit).
+            return merged(st, idx, valid & jnp.isfinite(new["cost"]), new)
+
+        return refine
+
+    def run_cascade(st, sel):
+        """The unconverged pixels of ``st`` among ``sel`` through the compacted passes."""
+        for i, size in enumerate(cascade):
+            stop = cascade[i + 1] if i + 1 < len(cascade) else 0
+            st = for_blocks(sel & ~st["done"], size, st, refine_until(stop))
+        return st
 
     if opts["refine"] and fused:
-        # Stragglers (not converged when the first pass stopped) continue on their own, so
-        # the whole image does not pay for the slowest pixels (cf. a vmapped while_loop).
-        state = for_blocks(active & ~state["done"], block, state, refine)
+        state = run_cascade(state, active)
 
     restarted = jnp.zeros(npx, bool)
     ambiguous = jnp.zeros(npx, bool)
     mode = opts["multistart"]
     if mode:
-        g_first, cost_first, done_first = state["g"], state["cost"], state["done"]
-        nobs = rowsum(sw * sw)
-        scale = rowsum(images * images * sw * sw) / jnp.maximum(nobs, 1.0)
+        first = state
+        nobs = lightsum(sw * sw)
+        scale = lightsum(images * images * sw * sw) / jnp.maximum(nobs, 1.0)
         floor = 0.5 * nobs * (opts["ambiguity_rtol"] ** 2) * scale
         if mode == "all" or lights.shape[0] <= 4:
             sel, size = active, npx
@@ -314,14 +382,13 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             # brightness (the local minima of sharp lobes misfit systematically; noise
             # alone does not put a pixel above both). Typical = median over a subsample.
             stride = max(1, npx // 1024)
-            per_obs = cost_first / jnp.maximum(nobs, 1.0)
-            rel = cost_first / jnp.maximum(scale, 1e-30)
+            per_obs = first["cost"] / jnp.maximum(nobs, 1.0)
+            rel = first["cost"] / jnp.maximum(scale, 1e-30)
             sub = active[::stride]
             typ_obs = jnp.nanmedian(jnp.where(sub, per_obs[::stride], jnp.nan))
             typ_rel = jnp.nanmedian(jnp.where(sub, rel[::stride], jnp.nan))
-            high = (per_obs > 10.0 * typ_obs) & (rel > 10.0 * typ_rel) & (cost_first > floor)
-            sel, size = active & (~done_first | high), block_of(128)
-        n_first = jax.vmap(normal_of)(g_first)
+            high = (per_obs > 10.0 * typ_obs) & (rel > 10.0 * typ_rel) & (first["cost"] > floor)
+            sel, size = active & (~first["done"] | high), block_of(128)
         eps_rel = 1e-10 if dtype == jnp.float64 else 1e-5
 
         whole = size == npx and fused and opts["refine"]
@@ -329,65 +396,63 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
         def second(alt, idx, valid, gi):
             """The second start of the selected pixels: the best far-away candidate, then LM.
             On the whole chunk (K ≤ 4) this pass stops like the first one, and its
-            stragglers are refined in blocks below."""
+            stragglers go through the cascade below."""
             # The cheapest candidate at least restart_min_angle_deg from the first solution
             # (candidates unrolled: struct-of-arrays costs, a running minimum).
-            n1 = n_first[gi]
+            p1, q1 = first["p"][gi], first["q"][gi]
+            n1 = _normal_soa(p1, q1)
             min_cos = np.cos(np.deg2rad(opts["restart_min_angle_deg"]))
-            im_i, sw_i = images[gi], sw[gi]
-            imax_i = None if imax is None else imax[gi]
+            cands = _alt_starts(p1, q1, dtype)
+            costs = candidate_costs(
+                rmap, lights, images[:, gi], sw[:, gi], None if imax is None else imax[gi], cands
+            )
             best_c = jnp.full(gi.shape, jnp.inf, dtype)
-            g_alt0 = g_first[gi]
-            cands = _alt_starts(g_first[gi], dtype)
-            costs = candidate_costs(rmap, lights, im_i, sw_i, imax_i, cands)
-            for cand, cc in zip(cands, costs):
-                far = _cos_between(jax.vmap(normal_of)(cand), n1) < min_cos
+            pa, qa = p1, q1
+            for (cp, cq), cc in zip(cands, costs):
+                far = _dot3(_normal_soa(cp, cq), n1) < min_cos
                 cc = jnp.where(far & jnp.isfinite(cc), cc, jnp.inf)
                 take = cc < best_c
                 best_c = jnp.where(take, cc, best_c)
-                g_alt0 = jnp.where(take[:, None], cand, g_alt0)
+                pa, qa = jnp.where(take, cp, pa), jnp.where(take, cq, qa)
             if whole:
-                out = run_on(gi, valid, g_alt0, n_iter, stop_at)
+                new = run_on(gi, valid, pa, qa, n_iter, stop_at)
             else:
-                out = run_on(gi, valid, g_alt0, n_iter + opts["refine_steps"])
-            g2, s2, cost2, done2, iters2 = out
-            return merged(alt, idx, valid, dict(g=g2, s=s2, cost=cost2, done=done2, iters=iters2))
+                new = run_on(gi, valid, pa, qa, budget)
+            return merged(alt, idx, valid, new)
 
         alt = dict(
-            g=jnp.zeros_like(g_first), s=jnp.zeros_like(state["s"]), cost=jnp.full_like(cost_first, jnp.inf),
-            done=jnp.zeros(npx, bool), iters=jnp.zeros(npx, jnp.int32),
+            p=jnp.zeros_like(first["p"]), q=jnp.zeros_like(first["q"]), s=jnp.zeros_like(first["s"]),
+            cost=jnp.full_like(first["cost"], jnp.inf), done=jnp.zeros(npx, bool), iters=jnp.zeros(npx, jnp.int32),
         )
         alt = for_blocks(sel, size, alt, second)
         if whole:
-            alt = for_blocks(sel & ~alt["done"], block, alt, refine)
+            alt = run_cascade(alt, sel)
 
         # Compare the two solutions of every selected pixel (elementwise over the chunk).
-        cost1, cost2 = cost_first, alt["cost"]
+        cost1, cost2 = first["cost"], alt["cost"]
         # Costs closer than float resolution are ties: keep the first solution then.
         tie = 0.5 * nobs * eps_rel**2 * scale
         better = sel & jnp.isfinite(cost2) & (cost2 < cost1 * (1.0 - 1e-3) - tie)
         c_best = jnp.minimum(cost1, cost2)
         c_other = jnp.maximum(cost1, cost2)
         both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
-        apart = _cos_between(jax.vmap(normal_of)(alt["g"]), n_first) < np.cos(np.deg2rad(opts["ambiguity_angle_deg"]))
-        ambiguous = sel & both_fit & apart & done_first & alt["done"]
+        cos_apart = _dot3(_normal_soa(alt["p"], alt["q"]), _normal_soa(first["p"], first["q"]))
+        apart = cos_apart < np.cos(np.deg2rad(opts["ambiguity_angle_deg"]))
+        ambiguous = sel & both_fit & apart & first["done"] & alt["done"]
         restarted = better & apart
-        t = better[:, None]
-        state = dict(
-            g=jnp.where(t, alt["g"], state["g"]),
-            **{k_: jnp.where(better, alt[k_], state[k_]) for k_ in ("s", "cost", "done", "iters")},
-        )
+        state = {k_: jnp.where(better, alt[k_], first[k_]) for k_ in keys}
 
-    g, s, cost, done, iters = (state[k_] for k_ in ("g", "s", "cost", "done", "iters"))
+    p, q, s, cost, done, iters = (state[k_] for k_ in keys)
 
     if opts["loss"] != "l2":
         # Robust loss by iteratively reweighted least squares (IRLS): the weights of the
         # M-estimator are recomputed from the residuals, then LM is rerun from the solution.
         for _ in range(opts["irls_passes"]):
-            pred = jax.vmap(lambda gg: model(rmap, lights, gg))(g) * (s[:, None] if imax is None else imax[:, None])
+            g = jnp.stack([p, q], axis=1)
+            pred = jax.vmap(lambda gg: model(rmap, lights, gg))(g).T * (s if imax is None else imax)[None, :]
             e = pred - images
             if opts["robust_scale"] is None:
-                scale_px = 0.05 * jnp.max(images * (sw > 0), axis=1, keepdims=True) + 1e-12
+                scale_px = 0.05 * jnp.max(images * (sw > 0), axis=0, keepdims=True) + 1e-12
             else:
                 scale_px = jnp.asarray(opts["robust_scale"], dtype)
             u = jnp.abs(e) / scale_px
@@ -396,62 +461,81 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             else:  # cauchy
                 w = 1.0 / (1.0 + u * u)
             sw = jnp.where(sw > 0, jnp.sqrt(w), 0.0).astype(dtype)
-            g, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, g, opts, n_iter)
+            p, q, s, cost, done, iters = _run_backend(backend, rmap, lights, images, sw, imax, p, q, opts, n_iter)
 
-    # Differentiable re-attachment of the solution (implicit function theorem).
-    x = jnp.concatenate([g, s[:, None]], axis=1) if imax is None else g
-    x = implicit_solution((rmap, lights, images, imax), jax.lax.stop_gradient(x), sw)
-    g = x[:, :2]
-    s = x[:, 2] if imax is None else imax
+    if opts["differentiable"]:
+        # Differentiable re-attachment of the solution (implicit function theorem); the
+        # forward value is unchanged. Top-level (concrete) calls cannot be differentiated
+        # and skip it.
+        x = jnp.stack([p, q, s] if imax is None else [p, q], axis=1)
+        x = implicit_solution((rmap, lights, images.T, imax), jax.lax.stop_gradient(x), sw.T)
+        p, q = x[:, 0], x[:, 1]
+        s = x[:, 2] if imax is None else imax
 
-    # Local Jacobian, uncertainty, identifiability.
-    s_ng = jax.lax.stop_gradient(s)
-    n_used = rowsum((sw > 0).astype(jnp.int32))
+    # Local Jacobian, uncertainty, identifiability (elementwise over the pixels).
+    p_ng, q_ng, s_ng = (jax.lax.stop_gradient(v) for v in (p, q, s))
+    n_used = lightsum((sw > 0).astype(jnp.int32))
     n_par = 3 if imax is None else 2
-    gram = fused_gram(rmap, lights, jax.lax.stop_gradient(g), sw, s_ng, imax is None)
-    inv_gram, det_gram = _sym_inverse_det(gram)
-    diag = jnp.diagonal(gram, axis1=1, axis2=2)
-    prod_diag = jnp.prod(jnp.maximum(diag, jnp.finfo(dtype).tiny), axis=1)
-    ident = jnp.clip(det_gram / prod_diag, 0.0, 1.0)
+    entries = fused_gram(rmap, lights, p_ng, q_ng, sw, s_ng, imax is None)
+    (i00, i01, i11), i22, ident = _gauss_newton_summary(*entries)
     dof = jnp.maximum(n_used - n_par, 1)
     sigma2 = 2.0 * jax.lax.stop_gradient(cost) / dof
     if opts["noise_std"] is not None:
         sigma2 = jnp.full_like(sigma2, opts["noise_std"] ** 2)
-    cov = inv_gram * sigma2[:, None, None]
-    # Var of the normal's direction: trace(J_n Cov_g J_nᵀ) = Σ_ab Cov_ab (J_nᵀ J_n)_ab.
-    g_ng = jax.lax.stop_gradient(g)
-    _, dndp, dndq = _normal_and_tangents(g_ng[:, 0], g_ng[:, 1])
-    m00 = jnp.sum(dndp * dndp, axis=-1)
-    m01 = jnp.sum(dndp * dndq, axis=-1)
-    m11 = jnp.sum(dndq * dndq, axis=-1)
-    var_n = cov[:, 0, 0] * m00 + 2.0 * cov[:, 0, 1] * m01 + cov[:, 1, 1] * m11
+    # Var of the normal's direction: trace(J_n Cov_g J_nᵀ) with J_n = ∂n/∂g, whose Gram
+    # matrix is [[1 + q², -pq], [-pq, 1 + p²]] / (1 + p² + q²)².
+    w2 = 1.0 + p_ng * p_ng + q_ng * q_ng
+    var_n = sigma2 * (i00 * (1.0 + q_ng * q_ng) - 2.0 * i01 * p_ng * q_ng + i11 * (1.0 + p_ng * p_ng)) / (w2 * w2)
     normal_std = jnp.degrees(jnp.sqrt(jnp.maximum(var_n, 0.0)))
-    imax_std = jnp.sqrt(jnp.maximum(cov[:, 2, 2], 0.0)) if imax is None else jnp.zeros_like(normal_std)
+    imax_std = jnp.sqrt(jnp.maximum(sigma2 * i22, 0.0)) if imax is None else jnp.zeros_like(normal_std)
     ambiguous = ambiguous | (ident < opts["identifiability_tol"])
 
-    normals = jax.vmap(normal_of)(g)
-    finite = jnp.all(jnp.isfinite(normals), axis=1) & jnp.isfinite(s)
+    nx, ny, nz = _normal_soa(p, q)
+    finite = jnp.isfinite(nx) & jnp.isfinite(ny) & jnp.isfinite(nz) & jnp.isfinite(s)
     status = jnp.where(done, int(Status.CONVERGED), int(Status.MAX_STEPS))
     status = jnp.where(ambiguous, int(Status.AMBIGUOUS), status)
     status = jnp.where(finite, status, int(Status.NONFINITE))
     residual = jnp.sqrt(2.0 * jax.lax.stop_gradient(cost) / jnp.maximum(n_used, 1))
-    out = dict(
-        normals=normals, imax=s, status=status, residual=residual, iterations=iters,
-        normal_std_deg=normal_std, imax_std=imax_std, identifiability=ident, restarted=restarted,
-    )
     # Inactive pixels: zero out.
-    out["normals"] = jnp.where(active[:, None], out["normals"], 0.0)
-    out["imax"] = jnp.where(active, out["imax"], 0.0)
-    for k in ("residual", "normal_std_deg", "imax_std", "identifiability"):
-        out[k] = jnp.where(active, out[k], 0.0)
-    out["iterations"] = jnp.where(active, out["iterations"], 0)
-    out["restarted"] = out["restarted"] & active
-    return out
+    def on(v):
+        return jnp.where(active, v, jnp.zeros((), v.dtype))
+
+    return dict(
+        normals=jnp.stack([on(nx), on(ny), on(nz)], axis=-1), imax=on(s), status=status,
+        residual=on(residual), iterations=on(iters), normal_std_deg=on(normal_std),
+        imax_std=on(imax_std), identifiability=on(ident), restarted=restarted & active,
+    )
 
 
 #: XLA options for the compiled core on CPU: 512-bit vectors (measured 10–20 % per LM
-#: iteration on this 2-core AVX-512 CPU; plain XLA prefers 256-bit).
+#: iteration on this 2-core AVX-512 CPU; plain XLA prefers 256-bit). Used only for float32
+#: solves of maps built from jaxps' own classes (see ``_vector512_safe``); clear this dict
+#: to compile every solve with XLA's defaults.
 CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
+
+def _vector512_safe(rmap, dtype) -> bool:
+    """Whether the core may be compiled with ``CPU_COMPILER_OPTIONS``: float32, and every
+    part of the map one of jaxps' own classes (no ``CustomLobe``, no user subclass or
+    function). XLA:CPU's out-of-line vector intrinsics (seen: ``atan``, which ``arctan``,
+    ``arctan2``, ``arcsin`` and ``arccos`` lower to) crashed with a misaligned load when
+    called from 512-bit code; jaxps' maps and the core avoid them, user code may not."""
+    if dtype != jnp.float32 or not CPU_COMPILER_OPTIONS:
+        return False
+
+    def ok(obj):
+        if isinstance(obj, eqx.Module):
+            cls = type(obj)
+            if not cls.__module__.startswith("jaxps.") or cls.__name__ == "CustomLobe":
+                return False
+            return all(ok(getattr(obj, f.name, None)) for f in dataclasses.fields(obj))
+        if isinstance(obj, (list, tuple)):
+            return all(ok(v) for v in obj)
+        if isinstance(obj, dict):
+            return all(ok(v) for v in obj.values())
+        return not callable(obj)
+
+    return ok(rmap)
 
 
 def _core_split(rmap_dyn, lights, images, sw, imax, active, n_iter, dyn_opts, rmap_static, static_opts):
@@ -468,16 +552,18 @@ def _solve_core_jit(rmap, lights, images, sw, imax, active, n_iter, opts, top_le
     """The jitted core: array leaves of the map and the array options are traced, the rest
     is static (one compilation per map structure and option set). Compiler options are
     only allowed on a top-level jit, so a call under an outer transformation
-    (``top_level=False``) uses XLA's defaults."""
+    (``top_level=False``) uses XLA's defaults, as do float64 solves and user-defined maps
+    (see ``_vector512_safe``)."""
     rmap_dyn, rmap_static = eqx.partition(rmap, eqx.is_array)
     dyn_opts = {k: v for k, v in opts.items() if isinstance(v, jax.Array)}
     static_opts = tuple(sorted((k, v) for k, v in opts.items() if k not in dyn_opts))
-    key = (jax.default_backend(), top_level)
+    wide = top_level and jax.default_backend() == "cpu" and _vector512_safe(rmap, images.dtype)
+    key = (jax.default_backend(), top_level, wide)
     if key not in _core_compiled:
         _core_compiled[key] = jax.jit(
             _core_split,
             static_argnums=(8, 9),
-            compiler_options=CPU_COMPILER_OPTIONS if key == ("cpu", True) else None,
+            compiler_options=dict(CPU_COMPILER_OPTIONS) if wide else None,
         )
     return _core_compiled[key](
         rmap_dyn, lights, images, sw, imax, active, n_iter, dyn_opts, rmap_static, static_opts
@@ -489,10 +575,13 @@ def _solve_core_jit(rmap, lights, images, sw, imax, active, n_iter, opts, top_le
 
 @eqx.filter_jit
 def _observations(images_kn, mask_flat, shadow_threshold, saturation, min_lights):
-    """Usable-observation weights and the pre-solve status of every pixel (jitted)."""
-    flat = images_kn.T  # (N, K)
+    """Usable-observation weights and the pre-solve status of every pixel (jitted):
+    ``clean, sw (K, N)``, ``status, active, n_used (N,)``. Sums over the lights are unrolled
+    (elementwise over the pixels)."""
+    flat = images_kn  # (K, N)
+    k = flat.shape[0]
     valid_obs = jnp.isfinite(flat) & (flat >= 0)
-    pixel_valid = jnp.all(valid_obs, axis=1)
+    pixel_valid = functools.reduce(jnp.logical_and, [valid_obs[l] for l in range(k)])
     clean = jnp.where(valid_obs, flat, 0.0)
     if shadow_threshold is None:
         peak = jnp.max(clean) if clean.size else jnp.asarray(1.0, clean.dtype)
@@ -502,15 +591,15 @@ def _observations(images_kn, mask_flat, shadow_threshold, saturation, min_lights
     lit = clean > thr
     unsat = jnp.ones_like(lit) if saturation is None else clean < saturation
     usable = lit & unsat & valid_obs
-    n_lit = jnp.sum(lit & valid_obs, axis=1)
-    n_used = jnp.sum(usable, axis=1)
-    status = jnp.full(flat.shape[0], int(Status.CONVERGED), jnp.int32)
+    n_lit = sum((lit[l] & valid_obs[l]).astype(jnp.int32) for l in range(k))
+    n_used = sum(usable[l].astype(jnp.int32) for l in range(k))
+    status = jnp.full(flat.shape[1], int(Status.CONVERGED), jnp.int32)
     status = jnp.where(n_used < min_lights, int(Status.TOO_FEW_LIGHTS), status)
     status = jnp.where((n_used < min_lights) & (n_lit >= min_lights), int(Status.SATURATED), status)
     status = jnp.where(pixel_valid, status, int(Status.INVALID_INPUT))
     status = jnp.where(mask_flat, status, int(Status.MASKED))
     active = status == int(Status.CONVERGED)
-    sw = jnp.where(usable & active[:, None], 1.0, 0.0).astype(clean.dtype)
+    sw = jnp.where(usable & active[None, :], 1.0, 0.0).astype(clean.dtype)
     return clean, sw, status, active, n_used
 
 
@@ -699,11 +788,11 @@ def solve(
         is_concrete(x)
         for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images, imax, active), eqx.is_array))
     )
-    npx = clean.shape[0]
+    npx = clean.shape[1]
     # The fused backend's iteration counts are traced arguments (one compilation for any
     # count); everything else in the options is static.
     n_steps = jnp.int32(opts["max_steps"])
-    core_opts = dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps))
+    core_opts = dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps), differentiable=traced)
     if traced or npx == 0:
         out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, n_steps, core_opts, top_level=False)
         return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
@@ -756,7 +845,7 @@ def solve(
 @jax.jit
 def _gather_rows(clean, sw, imax_flat, sl):
     """The rows ``sl`` of one chunk, gathered in one dispatch."""
-    return clean[sl], sw[sl], None if imax_flat is None else imax_flat[sl]
+    return clean[:, sl], sw[:, sl], None if imax_flat is None else imax_flat[sl]
 
 
 def _multistart_mode(m):
