@@ -390,3 +390,58 @@ def test_noisy_three_light_normalized_sphere_converges():
     err = np.asarray(angular_error_deg(res.normals, surf.normals))[solvable]
     assert np.sqrt(np.mean(err**2)) < 1.5
     assert np.percentile(err, 90) < 1.6
+
+
+def test_alternative_starts_match_the_angle_formula():
+    """The atan-free alternative starts equal the zenith ± δ (clipped to [0°, 75°]) at the
+    same azimuth, computed here with trigonometry in float64."""
+    rng = np.random.default_rng(3)
+    zen = np.concatenate([rng.uniform(0.0, np.deg2rad(80.0), 200), [0.0, np.deg2rad(74.0)]])
+    azi = np.concatenate([rng.uniform(-np.pi, np.pi, 200), [0.0, 1.0]])
+    p, q = -np.tan(zen) * np.cos(azi), -np.tan(zen) * np.sin(azi)
+    cands = solve_module._alt_starts(jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32), jnp.float32)
+    assert len(cands) == 11
+    for (cp, cq), off in zip(cands[:6], (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0)):
+        t = np.tan(np.clip(zen + np.deg2rad(off), 0.0, np.deg2rad(75.0)))
+        az = np.where(zen > 0, azi, 0.0)
+        np.testing.assert_allclose(np.asarray(cp), -t * np.cos(az), rtol=2e-5, atol=2e-6)
+        np.testing.assert_allclose(np.asarray(cq), -t * np.sin(az), rtol=2e-5, atol=2e-6)
+    tf = np.tan(np.deg2rad(45.0))
+    for (cp, cq), az in zip(cands[6:10], (0.0, 90.0, 180.0, 270.0)):
+        np.testing.assert_allclose(np.asarray(cp), -tf * np.cos(np.deg2rad(az)), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(cq), -tf * np.sin(np.deg2rad(az)), atol=1e-6)
+    assert np.all(np.asarray(cands[10][0]) == 0) and np.all(np.asarray(cands[10][1]) == 0)
+
+
+def test_wide_vectors_only_for_jaxps_maps_in_float32():
+    """512-bit compilation (XLA:CPU's vector atan crashed there) is limited to float32 and
+    maps built from jaxps' own classes."""
+    safe = solve_module._vector512_safe
+    assert safe(rf.tagare_eq12(), jnp.float32)
+    assert safe(GENERAL_MAP, jnp.float32)
+    assert safe(rf.Lambertian(), jnp.float32)
+    assert not safe(rf.tagare_eq12(), jnp.float64)
+    custom = rf.MLobedMap((rf.CustomLobe(1.0, lambda x: jnp.maximum(x, 0.0) ** 3), rf.NormalLobe(0.5)), 0.0)
+    assert not safe(custom, jnp.float32)
+
+    class UserMap(rf.Lambertian):
+        pass
+
+    assert not safe(UserMap(), jnp.float32)
+
+
+def test_second_starts_in_blocks_and_cascade(rig8):
+    """Phong with 8 lights: suspicious pixels get second starts in compacted blocks and the
+    stragglers go through the compaction cascade (this path once crashed XLA:CPU); the
+    result matches a solve without early stopping or compaction (``refine_steps=0``)."""
+    normals, imax = random_normals(3000, seed=4)
+    rmap = rf.phong_three_lobed()
+    images = jaxps.render(normals, rig8, rmap, imax=imax)
+    res = jaxps.solve(images, rig8, rmap)
+    err = np.asarray(angular_error_deg(res.normals, normals))
+    assert np.median(err) < 0.01 and np.mean(err < 0.1) >= 0.999
+    ref = jaxps.solve(images, rig8, rmap, refine_steps=0, max_steps=48)
+    ok = np.asarray(res.ok & ref.ok)
+    assert ok.mean() > 0.99
+    d = np.asarray(angular_error_deg(res.normals, ref.normals))[ok]
+    assert np.percentile(d, 99.9) < 0.01

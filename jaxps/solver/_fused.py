@@ -345,10 +345,9 @@ def fused_lm(
     sigma2_factor = jnp.where(dof >= 4, 2.0 / jnp.maximum(dof, 1.0), 0.0)
     floor = cost_floor * scale
 
-    def body(it, st):
-        p, q, lam, done, iters = st
-        _, cost, a, b, c, g0_, g1_ = full(p, q)
-        done = done | (cost <= floor)  # already at the float floor: nothing to improve
+    def propose(p, q, lam, a, b, c, g0_, g1_):
+        """The damped, rotation-limited step from ``(p, q)``: the trial point, the step's
+        normal rotation and the bound on |dn/dg|."""
         damp = lam * 0.5 * (a + c) + tiny
         a_d = a + damp
         c_d = c + damp
@@ -359,10 +358,12 @@ def fused_lm(
         metric = jax.lax.rsqrt(1.0 + p * p + q * q)  # bound on |dn/dg|
         rot = jnp.sqrt(d0 * d0 + d1 * d1) * metric
         shrink = jnp.minimum(1.0, max_rotation / jnp.maximum(rot, tiny))
-        step = rot * shrink
         p_t, q_t = materialize((p + d0 * shrink, q + d1 * shrink))
-        _, cost_t = cost_at(p_t, q_t)
-        cost_t = materialize(cost_t)
+        return p_t, q_t, rot * shrink, metric
+
+    def decide(it, lam, done, iters, cost, a, b, c, step, metric, cost_t):
+        """Accept/reject the trial and update the damping, the converged flags and the
+        iteration counts."""
         accept = jnp.isfinite(cost_t) & (cost_t < cost) & ~done
         small = step <= xtol
         # Statistically negligible: an accepted Gauss-Newton-like step (lam < 1) below stol
@@ -380,16 +381,25 @@ def fused_lm(
         newly_done = newly_done | (~accept & small & ~done)
         lam_new = jnp.where(accept, jnp.maximum(lam * 0.3, 1e-9), jnp.minimum(lam * 5.0, 1e9))
         return (
-            jnp.where(accept, p_t, p),
-            jnp.where(accept, q_t, q),
+            accept,
             jnp.where(done, lam, lam_new),
             done | newly_done,
             jnp.where(done, iters, it + 1).astype(jnp.int32),
         )
 
+    def body(it, st):
+        p, q, lam, done, iters = st
+        _, cost, a, b, c, g0_, g1_ = full(p, q)
+        done = done | (cost <= floor)  # already at the float floor: nothing to improve
+        p_t, q_t, step, metric = propose(p, q, lam, a, b, c, g0_, g1_)
+        _, cost_t = cost_at(p_t, q_t)
+        cost_t = materialize(cost_t)
+        accept, lam, done_new, iters = decide(it, lam, done, iters, cost, a, b, c, step, metric, cost_t)
+        return jnp.where(accept, p_t, p), jnp.where(accept, q_t, q), lam, done_new, iters
+
     state = (p0, q0, jnp.full((n,), lam0, dtype), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32))
     if stop_at is None:
-        p, q, lam, done, iters = jax.lax.fori_loop(0, n_iter, body, state)[:5]
+        out = jax.lax.fori_loop(0, n_iter, body, state)
     else:
         # Stop early once at most ``stop_at`` pixels are still iterating (the caller hands
         # those to a compacted pass), so the batch does not run to its slowest pixel.
@@ -398,6 +408,6 @@ def fused_lm(
             return (it < n_iter) & (jnp.sum(~st[3]) > stop_at)
 
         _, out = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body(c[0], c[1])), (0, state))
-        p, q, lam, done, iters = out[:5]
+    p, q, lam, done, iters = out
     s, cost = cost_at(p, q)
     return LMState(p, q, s, cost, lam, done | (cost <= floor), iters)

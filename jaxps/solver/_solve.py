@@ -250,8 +250,8 @@ def _lambertian_start(lights, images, sw):
 #: one compilation.
 TRACE_COUNT = 0
 
-import os as _os
-_CASCADE = tuple(int(x) for x in _os.environ.get("JX_CASCADE", "4,64").split(","))
+#: The compaction cascade: batch sizes as fractions of the chunk (see ``_solve_core``).
+_CASCADE = (4, 64)
 
 
 def _gauss_newton_summary(a, b, c, d=None, e=None, f=None):
@@ -420,27 +420,35 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
                 new = run_on(gi, valid, pa, qa, budget)
             return merged(alt, idx, valid, new)
 
-        alt = dict(
-            p=jnp.zeros_like(first["p"]), q=jnp.zeros_like(first["q"]), s=jnp.zeros_like(first["s"]),
-            cost=jnp.full_like(first["cost"], jnp.inf), done=jnp.zeros(npx, bool), iters=jnp.zeros(npx, jnp.int32),
-        )
-        alt = for_blocks(sel, size, alt, second)
-        if whole:
-            alt = run_cascade(alt, sel)
+        def second_starts():
+            """Second starts of the selected pixels, and the comparison with the first."""
+            alt = dict(
+                p=jnp.zeros_like(first["p"]), q=jnp.zeros_like(first["q"]), s=jnp.zeros_like(first["s"]),
+                cost=jnp.full_like(first["cost"], jnp.inf), done=jnp.zeros(npx, bool), iters=jnp.zeros(npx, jnp.int32),
+            )
+            alt = for_blocks(sel, size, alt, second)
+            if whole:
+                alt = run_cascade(alt, sel)
 
-        # Compare the two solutions of every selected pixel (elementwise over the chunk).
-        cost1, cost2 = first["cost"], alt["cost"]
-        # Costs closer than float resolution are ties: keep the first solution then.
-        tie = 0.5 * nobs * eps_rel**2 * scale
-        better = sel & jnp.isfinite(cost2) & (cost2 < cost1 * (1.0 - 1e-3) - tie)
-        c_best = jnp.minimum(cost1, cost2)
-        c_other = jnp.maximum(cost1, cost2)
-        both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
-        cos_apart = _dot3(_normal_soa(alt["p"], alt["q"]), _normal_soa(first["p"], first["q"]))
-        apart = cos_apart < np.cos(np.deg2rad(opts["ambiguity_angle_deg"]))
-        ambiguous = sel & both_fit & apart & first["done"] & alt["done"]
-        restarted = better & apart
-        state = {k_: jnp.where(better, alt[k_], first[k_]) for k_ in keys}
+            # Compare the two solutions of every selected pixel (elementwise over the chunk).
+            cost1, cost2 = first["cost"], alt["cost"]
+            # Costs closer than float resolution are ties: keep the first solution then.
+            tie = 0.5 * nobs * eps_rel**2 * scale
+            better = sel & jnp.isfinite(cost2) & (cost2 < cost1 * (1.0 - 1e-3) - tie)
+            c_best = jnp.minimum(cost1, cost2)
+            c_other = jnp.maximum(cost1, cost2)
+            both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
+            cos_apart = _dot3(_normal_soa(alt["p"], alt["q"]), _normal_soa(first["p"], first["q"]))
+            apart = cos_apart < np.cos(np.deg2rad(opts["ambiguity_angle_deg"]))
+            ambiguous = sel & both_fit & apart & first["done"] & alt["done"]
+            restarted = better & apart
+            return {k_: jnp.where(better, alt[k_], first[k_]) for k_ in keys}, ambiguous, restarted
+
+        # Nothing selected (the usual case with many lights on clean data): skip the pass
+        # and its bookkeeping over the chunk.
+        state, ambiguous, restarted = jax.lax.cond(
+            jnp.any(sel), second_starts, lambda: (first, jnp.zeros(npx, bool), jnp.zeros(npx, bool))
+        )
 
     p, q, s, cost, done, iters = (state[k_] for k_ in keys)
 
@@ -691,7 +699,7 @@ def solve(
     - ``mask``: boolean ``(H, W)``; pixels outside are ``MASKED`` and not solved.
     - ``backend``: ``"fused"`` (default), ``"optimistix"`` or ``"jaxopt"``.
     - ``max_steps``: LM iterations of the first pass (fused: default 12 in float32 / 20 in
-      float64, ending earlier once at most a 32nd of the chunk is still iterating; library
+      float64, ending earlier once at most a quarter of the chunk is still iterating; library
       backends: maximum, default 100).
     - ``multistart``: the restart safeguard and the ambiguity test. ``True`` (default,
       "auto"): every pixel gets a second start when K ≤ 4 (where Theorem 6.1's twin
@@ -706,7 +714,10 @@ def solve(
     - ``noise_std``: known noise level for the uncertainty (default: from the residual).
     - ``max_rotation``: LM step limit, radians of normal rotation per iteration.
     - ``xtol``: convergence when a step rotates the normal by less than this (radians;
-      default 2e-6 in float32, 1e-10 in float64).
+      default 1e-4 in float32, i.e. 0.006°, 1e-10 in float64). Near the solution LM
+      converges quadratically, so the error left after an accepted step of size δ is of
+      order δ² (noise-free float32 round trips stay at ~5e-6° median); on noisy data a
+      rejected step below ``xtol`` means the cost is at its float resolution.
     - ``xtol_std``: also converged when an accepted Gauss–Newton step rotates the normal by
       less than this many of its own standard deviations ($\sigma^2 (J^\top J)^{-1}$ from
       the residual): noisy pixels stop once they move far less than their uncertainty
@@ -721,11 +732,11 @@ def solve(
       ``robust_scale`` (intensity units; default 5 % of the pixel's brightest usable value).
       Gradients then treat the final weights as fixed.
     - ``chunk_size``: pixels per compiled call; all chunks reuse one compilation.
-    - ``refine_steps``: pixels not converged after the first pass are gathered into
-      compacted blocks (a 64th of a chunk each, as many as needed) and continue for up to
-      this many more iterations, each block until all its pixels converge (default
-      ``3 × max_steps``; 0 disables, and the first pass then runs all ``max_steps``).
-      Fused backend only.
+    - ``refine_steps``: pixels not converged after the first pass continue, compacted: as
+      one batch of a quarter of the chunk until at most a 64th is left, then in blocks of a
+      64th, each until all its pixels converge, within ``max_steps + refine_steps``
+      iterations per pixel in all (default ``3 × max_steps``; 0 disables, and the first
+      pass then runs all ``max_steps``). Fused backend only.
     - ``progress``: optional ``progress(done, total)`` callback after each chunk.
     - ``devices``: ``None`` (default device), ``"all"`` or a list of JAX devices: each
       chunk's pixel axis is sharded over them (e.g. CPU devices made with
@@ -766,7 +777,7 @@ def solve(
         max_steps=int(max_steps),
         multistart=_multistart_mode(multistart),
         max_rotation=float(max_rotation),
-        xtol=float(xtol if xtol is not None else (1e-10 if f64 else 2e-6)),
+        xtol=float(xtol if xtol is not None else (1e-10 if f64 else 1e-4)),
         xtol_std=float(xtol_std if xtol_std is not None else (0.0 if f64 else 0.05)),
         noise_std=noise_std,
         ambiguity_angle_deg=float(ambiguity_angle_deg),
