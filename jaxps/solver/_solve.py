@@ -581,9 +581,8 @@ def _solve_core_jit(rmap, lights, images, sw, imax, active, n_iter, opts, top_le
 # ----------------------------------------------------------------------------- input handling
 
 
-@eqx.filter_jit
-def _observations(images_kn, mask_flat, shadow_threshold, saturation, min_lights):
-    """Usable-observation weights and the pre-solve status of every pixel (jitted):
+def _observations_impl(images_kn, mask_flat, shadow_threshold, saturation, min_lights):
+    """Usable-observation weights and the pre-solve status of every pixel:
     ``clean, sw (K, N)``, ``status, active, n_used (N,)``. Sums over the lights are unrolled
     (elementwise over the pixels)."""
     flat = images_kn  # (K, N)
@@ -609,6 +608,9 @@ def _observations(images_kn, mask_flat, shadow_threshold, saturation, min_lights
     active = status == int(Status.CONVERGED)
     sw = jnp.where(usable & active[None, :], 1.0, 0.0).astype(clean.dtype)
     return clean, sw, status, active, n_used
+
+
+_observations = eqx.filter_jit(_observations_impl)
 
 
 def _prepare(images, lights, imax, mask, shadow_threshold, saturation, min_lights):
@@ -654,10 +656,7 @@ def _prepare(images, lights, imax, mask, shadow_threshold, saturation, min_light
         imax_flat = jnp.broadcast_to(imax_arr, shape).reshape(-1)
     thr = None if shadow_threshold is None else float(shadow_threshold)
     sat = None if saturation is None else float(saturation)
-    clean, sw, status, active, n_used = _observations(
-        images.reshape(k, -1), mask_flat, thr, sat, int(min_lights)
-    )
-    return images, lights, shape, clean, sw, imax_flat, status, active, n_used
+    return images.reshape(k, -1), lights, shape, mask_flat, imax_flat, (thr, sat, int(min_lights))
 
 
 def solve(
@@ -763,10 +762,10 @@ def solve(
             f"solve: rmap must be a jaxps reflectance map, got {type(rmap).__name__}; "
             "e.g. jaxps.reflectance.tagare_eq12()"
         )
-    images, lights, shape, clean, sw, imax_flat, status0, active, n_used = _prepare(
+    images_kn, lights, shape, mask_flat, imax_flat, obs = _prepare(
         images, lights, imax, mask, shadow_threshold, saturation, min_lights
     )
-    dtype = clean.dtype
+    dtype = images_kn.dtype
     f64 = dtype == jnp.float64
     if max_steps is None:
         max_steps = (20 if f64 else 12) if backend == "fused" else 100
@@ -793,21 +792,33 @@ def solve(
         library_atol=1e-10 if f64 else 1e-6,
         library_tol=1e-12 if f64 else 1e-5,
     )
-    # Under an outer jit the inputs may be concrete constants while the pre-solve outputs
-    # are tracers: both must be concrete for the chunked path.
-    traced = not all(
-        is_concrete(x)
-        for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images, imax, active), eqx.is_array))
+    # Under an outer jit the inputs may be concrete constants while everything computed
+    # here is a tracer (the probe): both must be concrete for the chunked path.
+    traced = isinstance(jnp.zeros((), bool), jax.core.Tracer) or not all(
+        is_concrete(x) for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images_kn, imax), eqx.is_array))
     )
-    npx = clean.shape[1]
+    npx = images_kn.shape[1]
     # The fused backend's iteration counts are traced arguments (one compilation for any
     # count); everything else in the options is static.
     n_steps = jnp.int32(opts["max_steps"])
     core_opts = dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps), differentiable=traced)
+    stat = (obs, tuple(shape), backend, imax is not None)
+    single_device = devices is None or (devices != "all" and len(list(devices)) <= 1) or (
+        devices == "all" and len(jax.devices()) == 1
+    )
     if traced or npx == 0:
-        out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, n_steps, core_opts, top_level=False)
-        return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
+        return _solve_whole_jit(rmap, lights, images_kn, mask_flat, imax_flat, n_steps, core_opts, stat, top_level=False)
+    if single_device and npx <= int(chunk_size) and (mask is None or np.mean(np.asarray(mask)) >= 0.75):
+        # One chunk holds the image and (nearly) every pixel is to be solved: one
+        # computation from the images to the result (pixels found unusable on the way are
+        # carried along, flagged and zeroed, rather than gathered out).
+        res = _solve_whole_jit(rmap, lights, images_kn, mask_flat, imax_flat, n_steps, core_opts, stat)
+        if progress is not None:
+            jax.block_until_ready(res.status)
+            progress(npx, npx)
+        return res
 
+    clean, sw, status0, active, n_used = _observations(images_kn, mask_flat, *obs)
     # Concrete inputs: solve only the active pixels, in fixed-size chunks (one compilation).
     idx = np.nonzero(np.asarray(active))[0]
     n_act = idx.size
@@ -827,13 +838,6 @@ def solve(
         pad = n_chunks * csize - n_act
         idx_p = np.concatenate([idx, np.full(pad, idx[0] if n_act else 0)])
         act_p = np.concatenate([np.ones(n_act, bool), np.zeros(pad, bool)])
-        if n_chunks == 1 and pad == 0 and n_act == npx and sharding is None:
-            # Every pixel active and one chunk: no gather or scatter.
-            out = _solve_core_jit(rmap, lights, clean, sw, imax_flat, active, n_steps, core_opts)
-            if progress is not None:
-                jax.block_until_ready(out["status"])
-                progress(n_act, n_act)
-            return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
         pieces = []
         for c in range(n_chunks):
             sl = jnp.asarray(idx_p[c * csize:(c + 1) * csize])
@@ -850,7 +854,7 @@ def solve(
             for key in pieces[0]:
                 results[key] = jnp.concatenate([p[key] for p in pieces], axis=0)[:n_act]
     out = _scatter(results, jnp.asarray(idx), npx, dtype)
-    return _assemble(out, status0, active, n_used, shape, backend, imax is not None, imax_flat)
+    return _assemble(out, status0, active, n_used, shape, backend, imax is not None)
 
 
 @jax.jit
@@ -891,8 +895,7 @@ def _scatter(results, idx, npx, dtype):
     return {k: v.at[idx].set(results[k].astype(v.dtype)) for k, v in zeros.items()}
 
 
-@eqx.filter_jit
-def _assemble(out, status0, active, n_used, shape, backend, normalized, imax_flat):
+def _assemble_impl(out, status0, active, n_used, shape, backend, normalized):
     status = jnp.where(active, out["status"], status0).astype(jnp.int8)
     imax_out = out["imax"]
     ok = status == int(Status.CONVERGED)
@@ -914,4 +917,37 @@ def _assemble(out, status0, active, n_used, shape, backend, normalized, imax_fla
         restarted=rs(out["restarted"]),
         backend=backend,
         normalized=normalized,
+    )
+
+
+_assemble = eqx.filter_jit(_assemble_impl)
+
+
+def _whole_split(rmap_dyn, lights, images_kn, mask_flat, imax, n_iter, dyn_opts, rmap_static, static_opts, stat):
+    """Observations, core and result in one computation (one chunk holds every pixel)."""
+    obs, shape, backend, normalized = stat
+    clean, sw, status0, active, n_used = _observations_impl(images_kn, mask_flat, *obs)
+    out = _core_split(rmap_dyn, lights, clean, sw, imax, active, n_iter, dyn_opts, rmap_static, static_opts)
+    return _assemble_impl(out, status0, active, n_used, shape, backend, normalized)
+
+
+_whole_compiled = {}
+
+
+def _solve_whole_jit(rmap, lights, images_kn, mask_flat, imax, n_iter, opts, stat, top_level=True):
+    """[`_solve_core_jit`][] for a whole image in one call, observations and result
+    assembly included (no host round trip, one dispatch)."""
+    rmap_dyn, rmap_static = eqx.partition(rmap, eqx.is_array)
+    dyn_opts = {k: v for k, v in opts.items() if isinstance(v, jax.Array)}
+    static_opts = tuple(sorted((k, v) for k, v in opts.items() if k not in dyn_opts))
+    wide = top_level and jax.default_backend() == "cpu" and _vector512_safe(rmap, images_kn.dtype)
+    key = (jax.default_backend(), top_level, wide)
+    if key not in _whole_compiled:
+        _whole_compiled[key] = jax.jit(
+            _whole_split,
+            static_argnums=(7, 8, 9),
+            compiler_options=dict(CPU_COMPILER_OPTIONS) if wide else None,
+        )
+    return _whole_compiled[key](
+        rmap_dyn, lights, images_kn, mask_flat, imax, n_iter, dyn_opts, rmap_static, static_opts, stat
     )
