@@ -39,7 +39,7 @@ def parse():
     ap.add_argument("--zenith", type=float, default=40.0, help="light zenith, degrees")
     ap.add_argument("--subset", type=int, default=4096, help="pixels for optimistix/jaxopt")
     ap.add_argument("--scipy-subset", type=int, default=300, help="pixels for scipy")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--vector512", action="store_true", help="set --xla_cpu_prefer_vector_width=512")
     ap.add_argument("--skip", nargs="*", default=[], help="methods to skip")
     return ap.parse_args()
