@@ -795,7 +795,8 @@ def solve(
     # Under an outer jit the inputs may be concrete constants while everything computed
     # here is a tracer (the probe): both must be concrete for the chunked path.
     traced = isinstance(jnp.zeros((), bool), jax.core.Tracer) or not all(
-        is_concrete(x) for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images_kn, imax), eqx.is_array))
+        is_concrete(x)
+        for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images_kn, imax, mask_flat), eqx.is_array))
     )
     npx = images_kn.shape[1]
     # The fused backend's iteration counts are traced arguments (one compilation for any
@@ -808,7 +809,7 @@ def solve(
     )
     if traced or npx == 0:
         return _solve_whole_jit(rmap, lights, images_kn, mask_flat, imax_flat, n_steps, core_opts, stat, top_level=False)
-    if single_device and npx <= int(chunk_size) and (mask is None or np.mean(np.asarray(mask)) >= 0.75):
+    if single_device and npx <= int(chunk_size) and np.mean(np.asarray(mask_flat)) >= 0.75:
         # One chunk holds the image and (nearly) every pixel is to be solved: one
         # computation from the images to the result (pixels found unusable on the way are
         # carried along, flagged and zeroed, rather than gathered out).
