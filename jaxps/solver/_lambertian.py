@@ -39,19 +39,26 @@ class LambertianResult(NamedTuple):
     """True where at least 3 lights were used and the system was well conditioned."""
 
 
+def adjugate3_sym_entries(a, b, c, d, e, f):
+    """Cofactors ``(c00, c01, c02, c11, c12, c22)`` and determinant of the symmetric 3×3
+    matrix $[[a, b, c], [b, d, e], [c, e, f]]$ given by its entries (any matching shapes):
+    closed form, elementwise."""
+    c00 = d * f - e * e
+    c01 = c * e - b * f
+    c02 = b * e - c * d
+    c11 = a * f - c * c
+    c12 = b * c - a * e
+    c22 = a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    return (c00, c01, c02, c11, c12, c22), det
+
+
 def adjugate3_sym(m: Float[Array, "*B 3 3"]):
     """Cofactors ``(c00, c01, c02, c11, c12, c22)`` and determinant of symmetric 3×3
     matrices, in closed form (batched LAPACK is slow for such tiny systems)."""
-    a, bb, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    d, e, f = m[..., 1, 1], m[..., 1, 2], m[..., 2, 2]
-    c00 = d * f - e * e
-    c01 = c * e - bb * f
-    c02 = bb * e - c * d
-    c11 = a * f - c * c
-    c12 = bb * c - a * e
-    c22 = a * d - bb * bb
-    det = a * c00 + bb * c01 + c * c02
-    return (c00, c01, c02, c11, c12, c22), det
+    return adjugate3_sym_entries(
+        m[..., 0, 0], m[..., 0, 1], m[..., 0, 2], m[..., 1, 1], m[..., 1, 2], m[..., 2, 2]
+    )
 
 
 def solve3x3_sym(m: Float[Array, "*B 3 3"], b: Float[Array, "*B 3"], rcond: float = 1e-6):

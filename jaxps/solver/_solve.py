@@ -52,6 +52,7 @@ from ._fused import fused_lm
 from ._fused import gram as fused_gram
 from ._fused import candidate_costs, lightsum
 from ._implicit import implicit_solution
+from ._lambertian import adjugate3_sym_entries
 from ._problem import model
 from ._status import Status, status_counts
 
@@ -225,13 +226,7 @@ def _lambertian_start(lights, images, sw):
 
     m00, m01, m02, m11, m12, m22 = msum(0, 0), msum(0, 1), msum(0, 2), msum(1, 1), msum(1, 2), msum(2, 2)
     b0, b1, b2 = (sum(wi[l] * lights[l, i] for l in range(k)) for i in range(3))
-    c00 = m11 * m22 - m12 * m12
-    c01 = m02 * m12 - m01 * m22
-    c02 = m01 * m12 - m02 * m11
-    c11 = m00 * m22 - m02 * m02
-    c12 = m01 * m02 - m00 * m12
-    c22 = m00 * m11 - m01 * m01
-    det = m00 * c00 + m01 * c01 + m02 * c02
+    (c00, c01, c02, c11, c12, c22), det = adjugate3_sym_entries(m00, m01, m02, m11, m12, m22)
     scale = (m00 + m11 + m22) / 3.0
     good = jnp.abs(det) > 1e-6 * scale**3  # as solve3x3_sym
     x0 = c00 * b0 + c01 * b1 + c02 * b2
@@ -269,13 +264,11 @@ def _gauss_newton_summary(a, b, c, d=None, e=None, f=None):
         i00, i01, i11, i22 = c * inv_det, -b * inv_det, a * inv_det, jnp.zeros_like(a)
         prod_diag = jnp.maximum(a, tiny) * jnp.maximum(c, tiny)
     else:
-        c00 = c * f - e * e
-        c01 = d * e - b * f
-        c02 = b * e - c * d
-        det = a * c00 + b * c01 + d * c02
+        # [[a, b, d], [b, c, e], [d, e, f]] in the (p, q, s) order.
+        (c00, c01, _, c11, _, c22), det = adjugate3_sym_entries(a, b, d, c, e, f)
         good = det > tiny
         inv_det = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
-        i00, i01, i11, i22 = c00 * inv_det, c01 * inv_det, (a * f - d * d) * inv_det, (a * c - b * b) * inv_det
+        i00, i01, i11, i22 = c00 * inv_det, c01 * inv_det, c11 * inv_det, c22 * inv_det
         prod_diag = jnp.maximum(a, tiny) * jnp.maximum(c, tiny) * jnp.maximum(f, tiny)
     ident = jnp.clip(det / prod_diag, 0.0, 1.0)
     return (i00, i01, i11), i22, ident
@@ -553,29 +546,28 @@ def _core_split(rmap_dyn, lights, images, sw, imax, active, n_iter, dyn_opts, rm
     )
 
 
-_core_compiled = {}
+_compiled = {}
 
 
-def _solve_core_jit(rmap, lights, images, sw, imax, active, n_iter, opts, top_level=True):
-    """The jitted core: array leaves of the map and the array options are traced, the rest
-    is static (one compilation per map structure and option set). Compiler options are
-    only allowed on a top-level jit, so a call under an outer transformation
-    (``top_level=False``) uses XLA's defaults, as do float64 solves and user-defined maps
-    (see ``_vector512_safe``)."""
+def _compiled_call(split_fn, rmap, dtype, opts, arrays, extra_static=(), top_level=True):
+    """Call ``split_fn(rmap_dyn, *arrays, dyn_opts, rmap_static, static_opts, *extra_static)``
+    jitted: the map's array leaves and the array options are traced, the rest is static
+    (one compilation per map structure and option set). Compiler options are only allowed
+    on a top-level jit, so a call under an outer transformation (``top_level=False``) uses
+    XLA's defaults, as do float64 solves and user-defined maps (see ``_vector512_safe``)."""
     rmap_dyn, rmap_static = eqx.partition(rmap, eqx.is_array)
     dyn_opts = {k: v for k, v in opts.items() if isinstance(v, jax.Array)}
     static_opts = tuple(sorted((k, v) for k, v in opts.items() if k not in dyn_opts))
-    wide = top_level and jax.default_backend() == "cpu" and _vector512_safe(rmap, images.dtype)
-    key = (jax.default_backend(), top_level, wide)
-    if key not in _core_compiled:
-        _core_compiled[key] = jax.jit(
-            _core_split,
-            static_argnums=(8, 9),
+    wide = top_level and jax.default_backend() == "cpu" and _vector512_safe(rmap, dtype)
+    key = (split_fn, jax.default_backend(), top_level, wide)
+    if key not in _compiled:
+        first_static = len(arrays) + 2
+        _compiled[key] = jax.jit(
+            split_fn,
+            static_argnums=tuple(range(first_static, first_static + 2 + len(extra_static))),
             compiler_options=dict(CPU_COMPILER_OPTIONS) if wide else None,
         )
-    return _core_compiled[key](
-        rmap_dyn, lights, images, sw, imax, active, n_iter, dyn_opts, rmap_static, static_opts
-    )
+    return _compiled[key](rmap_dyn, *arrays, dyn_opts, rmap_static, static_opts, *extra_static)
 
 
 # ----------------------------------------------------------------------------- input handling
@@ -808,12 +800,17 @@ def solve(
         devices == "all" and len(jax.devices()) == 1
     )
     if traced or npx == 0:
-        return _solve_whole_jit(rmap, lights, images_kn, mask_flat, imax_flat, n_steps, core_opts, stat, top_level=False)
+        return _compiled_call(
+            _whole_split, rmap, dtype, core_opts, (lights, images_kn, mask_flat, imax_flat, n_steps), (stat,),
+            top_level=False,
+        )
     if single_device and npx <= int(chunk_size) and np.mean(np.asarray(mask_flat)) >= 0.75:
         # One chunk holds the image and (nearly) every pixel is to be solved: one
         # computation from the images to the result (pixels found unusable on the way are
         # carried along, flagged and zeroed, rather than gathered out).
-        res = _solve_whole_jit(rmap, lights, images_kn, mask_flat, imax_flat, n_steps, core_opts, stat)
+        res = _compiled_call(
+            _whole_split, rmap, dtype, core_opts, (lights, images_kn, mask_flat, imax_flat, n_steps), (stat,)
+        )
         if progress is not None:
             jax.block_until_ready(res.status)
             progress(npx, npx)
@@ -845,7 +842,7 @@ def solve(
             args = [*_gather_rows(clean, sw, imax_flat, sl), jnp.asarray(act_p[c * csize:(c + 1) * csize])]
             if sharding is not None:
                 args = [None if a is None else jax.device_put(a, sharding) for a in args]
-            pieces.append(_solve_core_jit(rmap, lights, *args, n_steps, core_opts))
+            pieces.append(_compiled_call(_core_split, rmap, dtype, core_opts, (lights, *args, n_steps)))
             if progress is not None:
                 jax.block_until_ready(pieces[-1]["status"])  # report work done, not dispatched
                 progress(min((c + 1) * csize, n_act), n_act)
@@ -930,25 +927,3 @@ def _whole_split(rmap_dyn, lights, images_kn, mask_flat, imax, n_iter, dyn_opts,
     clean, sw, status0, active, n_used = _observations_impl(images_kn, mask_flat, *obs)
     out = _core_split(rmap_dyn, lights, clean, sw, imax, active, n_iter, dyn_opts, rmap_static, static_opts)
     return _assemble_impl(out, status0, active, n_used, shape, backend, normalized)
-
-
-_whole_compiled = {}
-
-
-def _solve_whole_jit(rmap, lights, images_kn, mask_flat, imax, n_iter, opts, stat, top_level=True):
-    """[`_solve_core_jit`][] for a whole image in one call, observations and result
-    assembly included (no host round trip, one dispatch)."""
-    rmap_dyn, rmap_static = eqx.partition(rmap, eqx.is_array)
-    dyn_opts = {k: v for k, v in opts.items() if isinstance(v, jax.Array)}
-    static_opts = tuple(sorted((k, v) for k, v in opts.items() if k not in dyn_opts))
-    wide = top_level and jax.default_backend() == "cpu" and _vector512_safe(rmap, images_kn.dtype)
-    key = (jax.default_backend(), top_level, wide)
-    if key not in _whole_compiled:
-        _whole_compiled[key] = jax.jit(
-            _whole_split,
-            static_argnums=(7, 8, 9),
-            compiler_options=dict(CPU_COMPILER_OPTIONS) if wide else None,
-        )
-    return _whole_compiled[key](
-        rmap_dyn, lights, images_kn, mask_flat, imax, n_iter, dyn_opts, rmap_static, static_opts, stat
-    )
