@@ -11,7 +11,11 @@ All methods run in this one process on the same data, with the same Lambertian s
 
 The slow baselines are timed on a random subset of pixels (``--subset``) and their rate in
 px/s is reported; accuracy is measured on the pixels each method solved. Compile time (first
-call minus a warm call) is reported separately from run time (best of ``--repeats``).
+call minus the best warm call) is reported separately from run time: the best of
+``--repeats`` calls, taken in turns with the other in-process methods (round robin), so that
+the speed drift of a shared machine (20-50 % over seconds here) does not enter the ratios.
+The baselines start from the same Lambertian least-squares normals a user would give them;
+jaxps corrects that start for the map first (``init="table"``, part of its solve).
 
     python benchmarks/bench_solver.py                     # K = 8, 256², noise-free and 1 %
     python benchmarks/bench_solver.py --lights 3 8 32 --sizes 64 128 256 512
@@ -92,15 +96,26 @@ def make_residual(rmap, lights):
 
 
 def timed(fn, repeats):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeats):
+    return timed_round_robin({"fn": fn}, repeats)["fn"]
+
+
+def timed_round_robin(fns, repeats):
+    """Time several methods in turns (``repeats`` rounds, each method once per round) and
+    keep each one's best: on a shared VM the speed drifts by 20-50 % over seconds, and
+    sequential blocks of repeats would put the drift into the ratios. Returns
+    ``{name: (output, compile_s, run_s)}``; compile = first call minus the best call."""
+    first, out, best = {}, {}, {}
+    for name, fn in fns.items():
         t0 = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return out, max(first - best, 0.0), best
+        out[name] = jax.block_until_ready(fn())
+        first[name] = time.perf_counter() - t0
+        best[name] = np.inf
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return {name: (out[name], max(first[name] - best[name], 0.0), best[name]) for name in fns}
 
 
 def accuracy(normals, imax, n_true, imax_true):
@@ -136,19 +151,16 @@ def main():
                     rows.append((label, method, n_solved, compile_s, run_s, n_solved / run_s, *acc))
                     print(f"  {label} {method:<22s} {n_solved / run_s:12.4g} px/s", file=sys.stderr)
 
-                if "jaxps" not in ARGS.skip:
-                    for ms in (True, False):
-                        out, c, r = timed(lambda ms=ms: jaxps.solve(images, lights, rmap, multistart=ms), ARGS.repeats)
-                        add("jaxps" + ("" if ms else " (1 start)"), npx, c, r, accuracy(out.normals, out.imax, n_true, imax_true))
-                        if ms:
-                            # Accuracy on exactly the pixels the slow baselines solve.
-                            acc_sub = accuracy(out.normals[sub], out.imax[sub], n_true[sub], imax_true[sub])
-                            rows.append((label, "jaxps, baseline subset", sub.size, float("nan"), float("nan"), float("nan"), *acc_sub))
-                if "lambertian" not in ARGS.skip:
-                    out, c, r = timed(lambda: jaxps.lambertian_ls(images, lights), ARGS.repeats)
-                    add("lambertian LS", npx, c, r, accuracy(out.normals, out.albedo, n_true, imax_true))
+                import warnings
+
                 im_sub = images[:, sub].T
                 x0_sub = x0_all[sub]
+                fns = {}
+                if "jaxps" not in ARGS.skip:
+                    fns["jaxps"] = lambda: jaxps.solve(images, lights, rmap)
+                    fns["jaxps (1 start)"] = lambda: jaxps.solve(images, lights, rmap, multistart=False)
+                if "lambertian" not in ARGS.skip:
+                    fns["lambertian LS"] = lambda: jaxps.lambertian_ls(images, lights)
                 if "optimistix" not in ARGS.skip:
                     solver = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)
 
@@ -160,33 +172,38 @@ def main():
 
                         return jax.vmap(one)(x0, obs)
 
-                    import warnings
-
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        out, c, r = timed(lambda: optx_batch(x0_sub, im_sub), ARGS.repeats)
-                    nn = jax.vmap(normal_of)(out)
-                    add("optimistix vmap", sub.size, c, r, accuracy(nn, out[:, 2], n_true[sub], imax_true[sub]))
+                    fns["optimistix vmap"] = lambda: optx_batch(x0_sub, im_sub)
                 if "jaxopt" not in ARGS.skip:
-                    import warnings
-
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         import jaxopt
 
-                        @jax.jit
-                        def jaxopt_batch(x0, obs):
-                            def one(x0, obs):
-                                lm = jaxopt.LevenbergMarquardt(
-                                    residual_fun=lambda x: residual(x, obs), maxiter=100, tol=1e-5, solver="cholesky"
-                                )
-                                return lm.run(x0).params
+                    @jax.jit
+                    def jaxopt_batch(x0, obs):
+                        def one(x0, obs):
+                            lm = jaxopt.LevenbergMarquardt(
+                                residual_fun=lambda x: residual(x, obs), maxiter=100, tol=1e-5, solver="cholesky"
+                            )
+                            return lm.run(x0).params
 
-                            return jax.vmap(one)(x0, obs)
+                        return jax.vmap(one)(x0, obs)
 
-                        out, c, r = timed(lambda: jaxopt_batch(x0_sub, im_sub), ARGS.repeats)
-                    nn = jax.vmap(normal_of)(out)
-                    add("jaxopt vmap (cholesky)", sub.size, c, r, accuracy(nn, out[:, 2], n_true[sub], imax_true[sub]))
+                    fns["jaxopt vmap (cholesky)"] = lambda: jaxopt_batch(x0_sub, im_sub)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    timings = timed_round_robin(fns, ARGS.repeats)
+                for method, (out, c, r) in timings.items():
+                    if method.startswith("jaxps"):
+                        add(method, npx, c, r, accuracy(out.normals, out.imax, n_true, imax_true))
+                        if method == "jaxps":
+                            # Accuracy on exactly the pixels the slow baselines solve.
+                            acc_sub = accuracy(out.normals[sub], out.imax[sub], n_true[sub], imax_true[sub])
+                            rows.append((label, "jaxps, baseline subset", sub.size, float("nan"), float("nan"), float("nan"), *acc_sub))
+                    elif method == "lambertian LS":
+                        add(method, npx, c, r, accuracy(out.normals, out.albedo, n_true, imax_true))
+                    else:
+                        nn = jax.vmap(normal_of)(out)
+                        add(method, sub.size, c, r, accuracy(nn, out[:, 2], n_true[sub], imax_true[sub]))
                 if "scipy" not in ARGS.skip:
                     from scipy.optimize import least_squares
 

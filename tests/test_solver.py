@@ -273,7 +273,12 @@ def test_gradients_match_finite_differences_float64(x64):
         up[i] = args[i] + h
         dn[i] = args[i] - h
         fd = (loss(*up) - loss(*dn)) / (2 * h)
-        np.testing.assert_allclose(grads[i], fd, rtol=1e-5, err_msg=name)
+        # The forward solve stops at a relative cost decrease of 1e-10 (float64 ftol;
+        # costs cannot locate a minimum with a non-zero residual, as here with c != 2.578,
+        # much better), so the solution and its finite difference carry a start-dependent
+        # error of ~1e-5 relative (measured: FD 2.830613 from the Lambertian start,
+        # 2.830671 from the table start, stable in h; implicit 2.830639 from both).
+        np.testing.assert_allclose(grads[i], fd, rtol=3e-5, err_msg=name)
     e = jnp.zeros_like(images).at[2, 3].set(h)
     fd = (loss(args[0], args[1], images + e, args[3]) - loss(args[0], args[1], images - e, args[3])) / (2 * h)
     np.testing.assert_allclose(grads[2][2, 3], fd, rtol=1e-5)
@@ -411,6 +416,59 @@ def test_alternative_starts_match_the_angle_formula():
         np.testing.assert_allclose(np.asarray(cp), -tf * np.cos(np.deg2rad(az)), atol=1e-6)
         np.testing.assert_allclose(np.asarray(cq), -tf * np.sin(np.deg2rad(az)), atol=1e-6)
     assert np.all(np.asarray(cands[10][0]) == 0) and np.all(np.asarray(cands[10][1]) == 0)
+
+
+def test_inverse_lambertian_table_start(rig8):
+    """The table start undoes most of the forescatter lobe's distortion of the Lambertian
+    estimate (eq. 12, 8 lights at 40°: median 7.5° → < 3°, worst 23° → < 15°), never has a
+    higher cost than the Lambertian start, and is the Lambertian start for Lambertian maps."""
+    from jaxps.solver import _fused, _start
+
+    normals, imax = random_normals(4000, seed=11)
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(normals, rig8, rmap, imax=imax)
+    sw = (images > 0).astype(images.dtype)
+
+    def err(pq):
+        n = jnp.stack(solve_module._normal_soa(*pq), axis=-1)
+        return np.asarray(angular_error_deg(n, normals))
+
+    lam = _start.lambertian_start(rig8, images, sw)
+    tab = _start.starting_gradients(rmap, rig8, images, sw, None, "table")
+    e_lam, e_tab = err(lam), err(tab)
+    assert np.median(e_lam) > 5.0 and np.max(e_lam) > 20.0
+    assert np.median(e_tab) < 3.0 and np.max(e_tab) < 15.0
+    c_lam, c_tab = _fused.candidate_costs(rmap, rig8, images, sw, None, [lam, tab])
+    assert np.all(np.asarray(c_tab) <= np.asarray(c_lam))
+    # Table entries: the gradient of a normal within the sampled zenith range, NaN if empty.
+    table = _start.inverse_lambertian_table(rmap, rig8, jnp.float32)
+    assert table.shape == (_start.TABLE_BINS**2,)
+    filled = np.isfinite(np.asarray(jnp.real(table)))
+    t = np.abs(np.asarray(table)[filled])
+    assert filled.mean() > 0.5 and np.all(t <= np.tan(np.deg2rad(_start.TABLE_MAX_ZENITH_DEG)) + 1e-4)
+    # Lambertian maps: the Lambertian start is exact and "auto" keeps it.
+    lamb_images = jaxps.render(normals, rig8, rf.Lambertian(), imax=imax)
+    auto = _start.starting_gradients(rf.Lambertian(), rig8, lamb_images, sw, None, "auto")
+    exact = _start.lambertian_start(rig8, lamb_images, sw)
+    np.testing.assert_array_equal(np.asarray(auto[0]), np.asarray(exact[0]))
+    with pytest.raises(ValueError, match="init must be"):
+        jaxps.solve(images, rig8, rmap, init="best")
+
+
+@pytest.mark.parametrize("n", [1, 31, 32, 33, 1000, 4096])
+def test_compact_indices_match_nonzero(n):
+    """The fast compaction (block prefix counts by small matrix products) gives the indices
+    of jnp.nonzero, padded with N."""
+    rng = np.random.default_rng(n)
+    for frac in (0.0, 0.3, 1.0):
+        sel = jnp.asarray(rng.uniform(size=n) < frac)
+        size = n + 7
+        got = np.asarray(jax.jit(solve_module._compact_indices, static_argnums=1)(sel, size))
+        want = np.asarray(jnp.nonzero(sel, size=size, fill_value=n)[0])
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(
+            np.asarray(solve_module._prefix_count(sel)), np.cumsum(np.asarray(sel))
+        )
 
 
 def test_wide_vectors_only_for_jaxps_maps_in_float32():

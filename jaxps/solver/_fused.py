@@ -239,6 +239,16 @@ def evaluate_cost(rmap, lights, p, q, wi, sw_t, imax, s_min):
     return s, 0.5 * sum(x * x for x in e)
 
 
+def model_rows(rmap, lights, p, q):
+    """The model $R(i_l, n(p, q))$ of all lights at gradients ``p, q (N,)``, as one
+    ``(K, N)`` array (m-lobed maps by eq. 14, others light by light)."""
+    form = _lobe_form(rmap)
+    if form is not None:
+        return _mlobed_stacked(form, lights, p, q, None, partials=False)
+    n = _normal_and_tangents(p, q)[0]
+    return jnp.stack([jax.vmap(lambda nv, light=lights[l]: rmap(light, nv))(n) for l in range(lights.shape[0])])
+
+
 def _weighted_rows(images, sw):
     """``(wi, sw, s_min)``: the weighted images ``(K, N)`` (stored once), the weights and
     the lower bound on I_max; ``images, sw (K, N)``."""

@@ -10,7 +10,8 @@ Pipeline per pixel:
    observations are taken as shadowed and dropped) and below ``saturation``. Fewer than
    ``min_lights`` usable observations → ``TOO_FEW_LIGHTS`` (or ``SATURATED``); any NaN,
    inf or negative value → ``INVALID_INPUT``; outside ``mask`` → ``MASKED``.
-2. **Initialisation** by Lambertian least squares on the usable observations.
+2. **Initialisation** by Lambertian least squares on the usable observations, corrected
+   for the map by an inverse-Lambertian lookup table ([`jaxps.solver._start`]).
 3. **Levenberg–Marquardt** in the pole-free gradient chart $g = (p, q)$ with $I_{\max}$
    eliminated by variable projection and clipped positive ([`jaxps.solver._problem`]).
    Backends: ``"fused"`` (jaxps' batched LM, the default, fast), ``"optimistix"``,
@@ -54,6 +55,7 @@ from ._fused import candidate_costs, lightsum
 from ._implicit import implicit_solution
 from ._lambertian import adjugate3_sym_entries
 from ._problem import model
+from ._start import starting_gradients
 from ._status import Status, status_counts
 
 __all__ = ["solve", "SolveResult"]
@@ -212,33 +214,41 @@ def _run_backend(backend, rmap, lights, images, sw, imax, p0, q0, opts, n_iter, 
     return g[:, 0], g[:, 1], s, cost, conv, steps.astype(jnp.int32)
 
 
-def _lambertian_start(lights, images, sw):
-    """Starting gradients ``(p0, q0)`` from weighted Lambertian least squares;
-    ``images, sw (K, N)``."""
-    w = sw * sw
-    wi = w * images
-    k = lights.shape[0]
-    # Weighted normal equations m = Σ_l w_l l_l l_lᵀ, b = Σ_l w_l I_l l_l, unrolled over the
-    # lights, solved by the adjugate: everything elementwise over the pixels (the einsums
-    # and stacked 3×3 systems ran as single-threaded contractions and strided copies).
-    def msum(i, j):
-        return sum(w[l] * lights[l, i] * lights[l, j] for l in range(k))
+def _prefix_count(sel):
+    """Inclusive prefix count of the bool vector ``sel (N,)``, int32 ``(N,)``.
 
-    m00, m01, m02, m11, m12, m22 = msum(0, 0), msum(0, 1), msum(0, 2), msum(1, 1), msum(1, 2), msum(2, 2)
-    b0, b1, b2 = (sum(wi[l] * lights[l, i] for l in range(k)) for i in range(3))
-    (c00, c01, c02, c11, c12, c22), det = adjugate3_sym_entries(m00, m01, m02, m11, m12, m22)
-    scale = (m00 + m11 + m22) / 3.0
-    good = jnp.abs(det) > 1e-6 * scale**3  # as solve3x3_sym
-    x0 = c00 * b0 + c01 * b1 + c02 * b2
-    x1 = c01 * b0 + c11 * b1 + c12 * b2
-    x2 = c02 * b0 + c12 * b1 + c22 * b2
-    # Only the direction matters (the 1/det scale cancels in p, q); where the system is
-    # singular, start at the camera axis. Keep the start visible and away from grazing
-    # (zenith <= ~80°).
-    sign = jnp.where(det < 0, -1.0, 1.0)
-    x0, x1, x2 = (jnp.where(good, sign * x, v) for x, v in ((x0, 0.0), (x1, 0.0), (x2, 1.0)))
-    nz = jnp.maximum(x2, 0.18 * jnp.sqrt(x0 * x0 + x1 * x1) + 1e-30)
-    return -x0 / nz, -x1 / nz
+    XLA:CPU's ``cumsum`` (and so ``jnp.nonzero``, which takes two of them) ran at ~5 ns
+    per element, as long as several LM iterations of a batch; this computes the same by
+    blocks of 32 with small triangular matrix products (exact: float32 counts below
+    2²⁴), ~7× faster. Lengths that are not a multiple of 32 are padded.
+    """
+    n = sel.shape[0]
+    if n >= 2**24:  # float32 counts would round
+        return jnp.cumsum(sel.astype(jnp.int32))
+    block = 32
+
+    def csum(x):
+        m = x.shape[0]
+        if m <= block:
+            return x @ jnp.triu(jnp.ones((m, m), x.dtype))
+        pad = (-m) % block
+        xb = jnp.pad(x, (0, pad)).reshape(-1, block)
+        within = xb @ jnp.triu(jnp.ones((block, block), x.dtype))
+        tot = within[:, -1]
+        return (within + (csum(tot) - tot)[:, None]).reshape(-1)[:m]
+
+    return csum(sel.astype(jnp.float32)).astype(jnp.int32)
+
+
+def _compact_indices(sel, size):
+    """The indices where ``sel (N,)`` is true, in order, padded with ``N`` to ``size``
+    entries (as ``jnp.nonzero(sel, size=size, fill_value=N)[0]``, but from one fast prefix
+    count and one scatter)."""
+    n = sel.shape[0]
+    target = jnp.where(sel, _prefix_count(sel) - 1, size)
+    return jnp.full((size,), n, jnp.int32).at[target].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop", unique_indices=True
+    )
 
 
 #: Number of times the core has been traced (compiled); lets tests check that chunks reuse
@@ -281,7 +291,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     TRACE_COUNT += 1
     dtype = images.dtype
     backend = opts["backend"]
-    p0, q0 = _lambertian_start(lights, images, sw)
+    p0, q0 = starting_gradients(rmap, lights, images, sw, imax, opts["init"])
     npx = p0.shape[0]
     fused = backend == "fused"
     # Pixels are handed on to later passes compacted, in a cascade: the first pass stops
@@ -306,7 +316,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
         """Run ``fn(carry, idx, valid, gi) -> carry`` on the pixels where ``sel``, compacted
         into blocks of ``size`` (as many blocks as needed, so the work is proportional to
         the number of selected pixels and no pixel is left out)."""
-        idx_all = jnp.nonzero(sel, size=npx + size, fill_value=npx)[0]
+        idx_all = _compact_indices(sel, npx + size)
         n_blocks = (jnp.sum(sel) + size - 1) // size
 
         def body(bk, c):
@@ -661,6 +671,7 @@ def solve(
     backend: str = "fused",
     max_steps: int | None = None,
     multistart: bool | str = True,
+    init: str = "auto",
     shadow_threshold: float | None = None,
     saturation: float | None = None,
     min_lights: int = 3,
@@ -698,6 +709,12 @@ def solve(
       ten times the image's typical cost both per observation and relative to the pixel's
       brightness), processed in compacted blocks (no pixel is left out). ``"all"``: every
       pixel. ``False``: off.
+    - ``init``: the starting normals. ``"lambertian"``: Lambertian least squares on the
+      usable observations. ``"table"``: per pixel the better (lower reduced cost) of that
+      and the map's inverse-Lambertian table, which undoes the distortion a forescatter
+      lobe puts into the Lambertian estimate (see [`jaxps.solver._start`]; ~1 ms per
+      solve to build). ``"auto"`` (default): ``"lambertian"`` for Lambertian maps, else
+      ``"table"``.
     - ``shadow_threshold``: observations ≤ this are dropped as shadowed (default
       ``1e-3 × max(images)``).
     - ``saturation``: observations ≥ this are dropped as saturated (default: none).
@@ -767,6 +784,7 @@ def solve(
         backend=backend,
         max_steps=int(max_steps),
         multistart=_multistart_mode(multistart),
+        init=_init_mode(init),
         max_rotation=float(max_rotation),
         xtol=float(xtol if xtol is not None else (1e-10 if f64 else 1e-4)),
         xtol_std=float(xtol_std if xtol_std is not None else (0.0 if f64 else 0.05)),
@@ -859,6 +877,12 @@ def solve(
 def _gather_rows(clean, sw, imax_flat, sl):
     """The rows ``sl`` of one chunk, gathered in one dispatch."""
     return clean[:, sl], sw[:, sl], None if imax_flat is None else imax_flat[sl]
+
+
+def _init_mode(init):
+    if init not in ("auto", "lambertian", "table"):
+        raise ValueError(f"solve: init must be 'auto', 'lambertian' or 'table', got {init!r}")
+    return init
 
 
 def _multistart_mode(m):
