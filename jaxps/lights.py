@@ -13,6 +13,7 @@ rows and scales them to unit length (use it for light files that store un-normal
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -23,12 +24,9 @@ __all__ = ["from_angles", "ring", "validate", "to_angles", "is_concrete"]
 
 
 def is_concrete(x) -> bool:
-    """True when ``x`` holds concrete values (not a tracer under jit/vmap/grad)."""
-    try:
-        np.asarray(x)
-        return True
-    except Exception:  # jax.errors.TracerArrayConversionError and friends
-        return False
+    """True when ``x`` holds concrete values (not a tracer under jit/vmap/grad). A type
+    check: converting the value to test it would copy (and wait for) device arrays."""
+    return not isinstance(x, jax.core.Tracer)
 
 
 def from_angles(zenith_deg: ArrayLike, azimuth_deg: ArrayLike) -> Float[Array, "K 3"]:

@@ -420,7 +420,7 @@ def test_alternative_starts_match_the_angle_formula():
 
 def test_inverse_lambertian_table_start(rig8):
     """The table start undoes most of the forescatter lobe's distortion of the Lambertian
-    estimate (eq. 12, 8 lights at 40°: median 7.5° → < 3°, worst 23° → < 15°), never has a
+    estimate (eq. 12, 8 lights at 40°: median 7.5° → < 0.5°, worst 23° → < 6°), never has a
     higher cost than the Lambertian start, and is the Lambertian start for Lambertian maps."""
     from jaxps.solver import _fused, _start
 
@@ -437,15 +437,21 @@ def test_inverse_lambertian_table_start(rig8):
     tab = _start.starting_gradients(rmap, rig8, images, sw, None, "table")
     e_lam, e_tab = err(lam), err(tab)
     assert np.median(e_lam) > 5.0 and np.max(e_lam) > 20.0
-    assert np.median(e_tab) < 3.0 and np.max(e_tab) < 15.0
+    assert np.median(e_tab) < 0.5 and np.max(e_tab) < 6.0
     c_lam, c_tab = _fused.candidate_costs(rmap, rig8, images, sw, None, [lam, tab])
     assert np.all(np.asarray(c_tab) <= np.asarray(c_lam))
-    # Table entries: the gradient of a normal within the sampled zenith range, NaN if empty.
-    table = _start.inverse_lambertian_table(rmap, rig8, jnp.float32)
-    assert table.shape == (_start.TABLE_BINS**2,)
-    filled = np.isfinite(np.asarray(jnp.real(table)))
-    t = np.abs(np.asarray(table)[filled])
-    assert filled.mean() > 0.5 and np.all(t <= np.tan(np.deg2rad(_start.TABLE_MAX_ZENITH_DEG)) + 1e-4)
+    # Table rows: the gradient of a normal within the sampled zenith range, its Lambertian
+    # estimate (a point of the bin, up to the fill from neighbours), NaN if empty.
+    table = np.asarray(_start.inverse_lambertian_table(rmap, rig8, jnp.float32))
+    bins = _start.TABLE_BINS
+    assert table.shape == (bins**2, 4)
+    filled = np.isfinite(table[:, 0].real)
+    assert filled.mean() > 0.5
+    assert np.all(np.abs(table[filled, 0]) <= np.tan(np.deg2rad(_start.TABLE_MAX_ZENITH_DEG)) + 1e-4)
+    u = table[filled, 1]
+    b = np.nonzero(filled)[0]
+    centre = ((b // bins + 0.5) / bins * 2 - 1) + 1j * ((b % bins + 0.5) / bins * 2 - 1)
+    assert np.median(np.abs(u - centre)) < 1.0 / bins and np.max(np.abs(u - centre)) < 5.0 * 2.0 / bins
     # Lambertian maps: the Lambertian start is exact and "auto" keeps it.
     lamb_images = jaxps.render(normals, rig8, rf.Lambertian(), imax=imax)
     auto = _start.starting_gradients(rf.Lambertian(), rig8, lamb_images, sw, None, "auto")

@@ -16,13 +16,16 @@ least-squares direction is scale-free), so it is tabulated once per solve: the m
 rendered at a grid of ``TABLE_SAMPLES``² normals (zenith ≤ 80°, lit lights only), each
 sample's Lambertian estimate is binned on a ``TABLE_BINS``² grid over $(n_{L,x}, n_{L,y})
 \in [-1, 1]^2$, and each bin keeps the sample whose estimate is nearest its centre; empty
-bins (where $\mathcal L$ expands) take a neighbour's entry (``TABLE_FILL`` passes). A
-pixel's table start is the entry of the bin of its own Lambertian estimate: an approximate
-$\mathcal L^{-1}$. Where $\mathcal L$ folds (several normals with one estimate, e.g. Phong
-lobes) or a pixel's usable lights differ from the lit ones, the entry can be wrong, so each
-pixel starts from whichever of the two candidates has the lower reduced cost (eq. 16 with
-$I_{\max}$ projected out, or eq. 17). Measured (K = 8, 256², eq. 12, float32): median
-start error 7.5° → 1.4°, LM iterations 4.0 → 2.8 on average, max 11 → 6.
+bins (where $\mathcal L$ expands) take a neighbour's entry (``TABLE_FILL`` passes). Each
+entry also stores its own estimate $u_b$ and $A_b \approx \partial g/\partial u$ from
+central differences with the neighbouring entries, so a pixel whose Lambertian estimate is
+$u$ starts from $g_b + A_b(u - u_b)$: $\mathcal L^{-1}$ to first order within the bin.
+Where $\mathcal L$ folds (several normals with one estimate, e.g. Phong lobes) or a pixel's
+usable lights differ from the lit ones, the entry can be wrong, so each pixel starts from
+whichever of the two candidates has the lower reduced cost (eq. 16 with $I_{\max}$
+projected out, or eq. 17). Measured (K = 8, 256², eq. 12, float32, noise-free / 1 %):
+median start error 7.5° → 0.21° / 0.62°, worst 23° → 3.8° / 10°; LM iterations 4.0 → 2.2
+on average (max 11 → 4); the start costs ~2 ms (table ~0.4, two cost evaluations ~1).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._fused import candidate_costs, model_rows
+from ._fused import candidate_costs, materialize, model_rows
 from ._lambertian import adjugate3_sym_entries
 
 __all__ = ["lambertian_start", "inverse_lambertian_table", "table_lookup", "starting_gradients"]
@@ -45,6 +48,8 @@ TABLE_BINS = 64
 TABLE_FILL = 3
 #: Largest sample zenith, degrees.
 TABLE_MAX_ZENITH_DEG = 80.0
+#: Largest first-order correction of a table entry (gradient units, ~17° at the axis).
+TABLE_MAX_CORRECTION = 0.3
 
 _INIT_MODES = ("auto", "lambertian", "table")
 
@@ -92,11 +97,13 @@ def _bin_of(p, q, bins):
 
 
 def inverse_lambertian_table(rmap, lights, dtype, samples=None, bins=None, fill=None):
-    r"""The table of $\mathcal L^{-1}$ (see the module docs), a complex ``(bins²,)`` array:
-    $p + iq$, the gradient of the normal whose Lambertian estimate falls nearest the centre
-    of each bin of the estimate's $(n_x, n_y)$ (row-major, $n_x$ first), NaN where the bin
-    is empty. ``lights (K, 3)``; pure JAX (traceable in the map's parameters and the
-    lights)."""
+    r"""The table of $\mathcal L^{-1}$ (see the module docs): a complex ``(bins², 4)``
+    array, one row per bin of the Lambertian estimate's $u = (n_x, n_y)$ (row-major, $n_x$
+    first): the entry's gradient $g = p + iq$, its estimate $u(g) = u_x + iu_y$, and the
+    rows $(A_{00} + iA_{01},\ A_{10} + iA_{11})$ of $A \approx \partial g/\partial u$ there
+    (central differences between the neighbouring entries; 0 at edges and folds); NaN rows
+    where the bin is empty. ``lights (K, 3)``; pure JAX (traceable in the map's parameters
+    and the lights)."""
     samples = TABLE_SAMPLES if samples is None else int(samples)
     bins = TABLE_BINS if bins is None else int(bins)
     fill = TABLE_FILL if fill is None else int(fill)
@@ -123,17 +130,74 @@ def inverse_lambertian_table(rmap, lights, dtype, samples=None, bins=None, fill=
         for dx, dy in ((0, -1), (0, 1), (-1, 0), (1, 0), (-1, -1), (1, 1), (-1, 1), (1, -1)):
             idx = jnp.where(idx < 0, pad[1 + dx : 1 + dx + bins, 1 + dy : 1 + dy + bins], idx)
     idx = idx.reshape(-1)
-    # One complex entry per bin (p + iq; NaN where empty): the lookup is a single gather.
-    return jnp.where(idx >= 0, jax.lax.complex(ps, qs)[jnp.maximum(idx, 0)], jnp.nan)
+    filled = (idx >= 0).reshape(bins, bins)
+    safe = jnp.maximum(idx, 0)
+    # Entries: the sample's gradient g and its estimate u (materialised: XLA would fuse the
+    # fill passes into every consumer).
+    gp, gq, ux, uy = (
+        v.reshape(bins, bins)
+        for v in materialize((ps[safe], qs[safe], *(w[safe] for w in _unit_xy(pl, ql))))
+    )
+    # ∂g/∂u by central differences between the neighbouring entries along both table axes
+    # (Δg = A Δu for the two difference pairs), where both neighbours exist and the
+    # differences are not degenerate (a fold or an edge): the first-order correction of
+    # the lookup (table_lookup).
+    def diff(v, axis):
+        lo = jnp.roll(v, 1, axis)
+        hi = jnp.roll(v, -1, axis)
+        return hi - lo
+
+    both = filled
+    for axis in (0, 1):
+        for shift in (1, -1):
+            both = both & jnp.roll(filled, shift, axis)
+    edge = np.zeros((bins, bins), bool)
+    edge[[0, -1], :] = True
+    edge[:, [0, -1]] = True
+    both = both & ~edge
+    dux, duy, dgp, dgq = (diff(v, 0) for v in (ux, uy, gp, gq))  # along n_x
+    eux, euy, egp, egq = (diff(v, 1) for v in (ux, uy, gp, gq))  # along n_y
+    det = dux * euy - eux * duy
+    regular = both & (jnp.abs(det) > 1e-3 * (dux * dux + duy * duy + eux * eux + euy * euy) + 1e-30)
+    inv_det = jnp.where(regular, 1.0 / jnp.where(regular, det, 1.0), 0.0)
+    # A = [Δg_x Δg_y] [Δu_x Δu_y]⁻¹.
+    a00 = (dgp * euy - egp * duy) * inv_det
+    a01 = (egp * dux - dgp * eux) * inv_det
+    a10 = (dgq * euy - egq * duy) * inv_det
+    a11 = (egq * dux - dgq * eux) * inv_det
+    rows = jnp.stack(
+        [jax.lax.complex(gp, gq), jax.lax.complex(ux, uy), jax.lax.complex(a00, a01), jax.lax.complex(a10, a11)],
+        axis=-1,
+    ).reshape(bins * bins, 4)
+    # Stored once: XLA:CPU would otherwise fuse (recompute) the table into every lookup.
+    return materialize(jnp.where(filled.reshape(-1, 1), rows, jnp.nan))
+
+
+def _unit_xy(p, q):
+    """``(n_x, n_y)`` of the normals of gradients ``p, q``."""
+    inv = jax.lax.rsqrt(1.0 + p * p + q * q)
+    return -p * inv, -q * inv
 
 
 def table_lookup(table, p0, q0):
-    """The table start of pixels whose Lambertian start is ``p0, q0 (N,)``: ``(p, q)``
-    (the Lambertian start itself where the bin is empty)."""
+    r"""The table start of pixels whose Lambertian start is ``p0, q0 (N,)``: ``(p, q)``.
+
+    With the bin's entry $g_b$, its estimate $u_b$ and $A_b \approx \partial g/\partial u$,
+    the pixel's estimate $u$ gives $g = g_b + A_b(u - u_b)$ (first order in the offset within the bin; the
+    correction is limited to ``TABLE_MAX_CORRECTION`` in gradient units). The Lambertian
+    start itself where the bin is empty."""
     bins = int(round(np.sqrt(table.shape[0])))
-    z = table[_bin_of(p0, q0, bins)[0]]
-    tp, tq = jnp.real(z), jnp.imag(z)
-    ok = jnp.isfinite(tp)
+    b, _ = _bin_of(p0, q0, bins)
+    row = table[b]  # (N, 4): one gather
+    inv = jax.lax.rsqrt(1.0 + p0 * p0 + q0 * q0)
+    du_x = -p0 * inv - jnp.real(row[:, 1])
+    du_y = -q0 * inv - jnp.imag(row[:, 1])
+    dp = jnp.real(row[:, 2]) * du_x + jnp.imag(row[:, 2]) * du_y
+    dq = jnp.real(row[:, 3]) * du_x + jnp.imag(row[:, 3]) * du_y
+    size = jnp.sqrt(dp * dp + dq * dq)
+    shrink = jnp.minimum(1.0, TABLE_MAX_CORRECTION / jnp.maximum(size, 1e-30))
+    tp, tq = jnp.real(row[:, 0]) + shrink * dp, jnp.imag(row[:, 0]) + shrink * dq
+    ok = jnp.isfinite(tp) & jnp.isfinite(tq)
     return jnp.where(ok, tp, p0), jnp.where(ok, tq, q0)
 
 
