@@ -257,12 +257,14 @@ def _weighted_rows(images, sw):
     return wi, sw, jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-20, dtype)
 
 
-def candidate_costs(rmap, lights, images, sw, imax, cands):
+def candidate_costs(rmap, lights, images, sw, imax, cands, with_scale=False):
     """Costs of the reduced problem at each candidate gradient in the list ``cands`` (of
     ``(p, q)`` pairs of ``(N,)``), a list of ``(N,)`` (``images, sw (K, N)``; ``imax (N,)``
-    or None): one struct-of-arrays evaluation per candidate."""
+    or None): one struct-of-arrays evaluation per candidate. With ``with_scale`` a list of
+    ``(s, cost)`` pairs (``s`` the projected I_max, or ``imax``)."""
     wi, sw_t, s_min = _weighted_rows(images, sw)
-    return [evaluate_cost(rmap, lights, cp, cq, wi, sw_t, imax, s_min)[1] for cp, cq in cands]
+    out = [evaluate_cost(rmap, lights, cp, cq, wi, sw_t, imax, s_min) for cp, cq in cands]
+    return out if with_scale else [c for _, c in out]
 
 
 def _paired_sums(pairs):
@@ -323,14 +325,19 @@ def fused_lm(
     ftol: float | None = None,
     lam0: float = 1e-3,
     stop_at=None,
+    s0=None,
+    cost0=None,
 ) -> LMState:
-    """Run ``n_iter`` LM iterations on all pixels.
+    r"""Run ``n_iter`` LM iterations on all pixels.
 
     **Arguments:** ``images (K, N)``, ``sw (K, N)`` square-root weights, ``imax (N,)`` or
     ``None`` (eq. 16), ``p0, q0 (N,)`` the starting gradients; ``n_iter`` may be traced. With
     ``stop_at`` (an int, may be traced) the loop ends as soon as at most that many pixels
     are unconverged (0: when all have converged). ``xtol`` (radians) and ``stol`` (standard
-    deviations of the normal) bound a negligible step. Returns the final [`LMState`][].
+    deviations of the normal) bound a negligible step. ``s0, cost0 (N,)``: $I_{\max}$ and
+    the cost at the start when the caller knows them (else evaluated here). The cost and
+    $I_{\max}$ of the point kept are carried through the loop (no evaluation after it).
+    Returns the final [`LMState`][].
     """
     dtype = images.dtype
     tiny = jnp.finfo(dtype).tiny
@@ -398,16 +405,22 @@ def fused_lm(
         )
 
     def body(it, st):
-        p, q, lam, done, iters = st
-        _, cost, a, b, c, g0_, g1_ = full(p, q)
+        p, q, lam, done, iters = st[:5]
+        s, cost, a, b, c, g0_, g1_ = full(p, q)
         done = done | (cost <= floor)  # already at the float floor: nothing to improve
         p_t, q_t, step, metric = propose(p, q, lam, a, b, c, g0_, g1_)
-        _, cost_t = cost_at(p_t, q_t)
-        cost_t = materialize(cost_t)
+        s_t, cost_t = materialize(cost_at(p_t, q_t))
         accept, lam, done_new, iters = decide(it, lam, done, iters, cost, a, b, c, step, metric, cost_t)
-        return jnp.where(accept, p_t, p), jnp.where(accept, q_t, q), lam, done_new, iters
+        return (
+            jnp.where(accept, p_t, p), jnp.where(accept, q_t, q), lam, done_new, iters,
+            jnp.where(accept, s_t, s), jnp.where(accept, cost_t, cost),
+        )
 
-    state = (p0, q0, jnp.full((n,), lam0, dtype), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32))
+    if cost0 is None:
+        s0, cost0 = cost_at(p0, q0)
+    elif imax is not None:
+        s0 = imax
+    state = (p0, q0, jnp.full((n,), lam0, dtype), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32), s0, cost0)
     if stop_at is None:
         out = jax.lax.fori_loop(0, n_iter, body, state)
     else:
@@ -418,6 +431,5 @@ def fused_lm(
             return (it < n_iter) & (jnp.sum(~st[3]) > stop_at)
 
         _, out = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body(c[0], c[1])), (0, state))
-    p, q, lam, done, iters = out
-    s, cost = cost_at(p, q)
+    p, q, lam, done, iters, s, cost = out
     return LMState(p, q, s, cost, lam, done | (cost <= floor), iters)

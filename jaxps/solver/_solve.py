@@ -168,7 +168,7 @@ def _reduced_cost(rmap, lights, g, images, sw, imax):
     return 0.5 * jnp.sum(e * e)
 
 
-def _run_backend(backend, rmap, lights, images, sw, imax, p0, q0, opts, n_iter, stop_at=None):
+def _run_backend(backend, rmap, lights, images, sw, imax, p0, q0, opts, n_iter, stop_at=None, s0=None, cost0=None):
     """One solver pass from ``(p0, q0)``; ``images, sw (K, N)``. Returns ``(p, q, s, cost,
     done, iters)``, each ``(N,)``."""
     if backend == "fused":
@@ -185,6 +185,8 @@ def _run_backend(backend, rmap, lights, images, sw, imax, p0, q0, opts, n_iter, 
             xtol=opts["xtol"],
             stol=opts["xtol_std"],
             stop_at=stop_at,
+            s0=s0,
+            cost0=cost0,
         )
         return st.p, st.q, st.s, st.cost, st.done, st.iters
     # The library backends are vmapped per pixel: rows are pixels.
@@ -291,7 +293,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     TRACE_COUNT += 1
     dtype = images.dtype
     backend = opts["backend"]
-    p0, q0 = starting_gradients(rmap, lights, images, sw, imax, opts["init"])
+    p0, q0, s0, cost0 = starting_gradients(rmap, lights, images, sw, imax, opts["init"], with_cost=True)
     npx = p0.shape[0]
     fused = backend == "fused"
     # Pixels are handed on to later passes compacted, in a cascade: the first pass stops
@@ -307,7 +309,7 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
     cascade = sorted({block_of(f) for f in _CASCADE}, reverse=True)
     stop_at = cascade[0] if (fused and opts["refine"]) else None
     p, q, s, cost, done, iters = _run_backend(
-        backend, rmap, lights, images, sw, imax, p0, q0, opts, n_iter, stop_at=stop_at
+        backend, rmap, lights, images, sw, imax, p0, q0, opts, n_iter, stop_at=stop_at, s0=s0, cost0=cost0
     )
     keys = ("p", "q", "s", "cost", "done", "iters")
     state = dict(zip(keys, (p, q, s, cost, done, iters)))
@@ -326,11 +328,11 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
 
         return jax.lax.fori_loop(0, n_blocks, body, carry)
 
-    def run_on(gi, valid, p_start, q_start, steps, stop=0):
+    def run_on(gi, valid, p_start, q_start, steps, stop=0, s_start=None, cost_start=None):
         sw_i = sw[:, gi] * valid[None, :]
         return dict(zip(keys, _run_backend(
             backend, rmap, lights, images[:, gi], sw_i, None if imax is None else imax[gi],
-            p_start, q_start, opts, steps, stop_at=stop if fused else None,
+            p_start, q_start, opts, steps, stop_at=stop if fused else None, s0=s_start, cost0=cost_start,
         )))
 
     def merged(st, idx, take, new):
@@ -348,7 +350,11 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             """Continue the pixels of one block from where ``st`` left them, until at most
             ``stop`` of them are still iterating (or the iteration budget is spent)."""
             spent = jnp.max(jnp.where(valid, st["iters"][gi], 0))
-            new = run_on(gi, valid, st["p"][gi], st["q"][gi], jnp.maximum(budget - spent, 0), stop)
+            # (Invalid lanes have zero weights: their cost is 0, not the gathered one.)
+            new = run_on(
+                gi, valid, st["p"][gi], st["q"][gi], jnp.maximum(budget - spent, 0), stop,
+                st["s"][gi], jnp.where(valid, st["cost"][gi], 0.0),
+            )
             new["iters"] = new["iters"] + st["iters"][gi]
             # The refinement starts where the previous pass stopped and LM never increases
             # the cost, so its result is taken (a cost comparison would hinge on rounding:

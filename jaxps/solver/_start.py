@@ -219,18 +219,23 @@ def _is_lambertian(rmap) -> bool:
     return False
 
 
-def starting_gradients(rmap, lights, images, sw, imax, init="auto"):
+def starting_gradients(rmap, lights, images, sw, imax, init="auto", with_cost=False):
     """Starting gradients ``(p0, q0)``, each ``(N,)``: the Lambertian start, or (``init``
     ``"table"``, or ``"auto"`` for non-Lambertian maps) the better by reduced cost of the
     Lambertian and the inverse-Lambertian-table start. ``images, sw (K, N)``, ``imax (N,)``
-    or None."""
+    or None. With ``with_cost``: ``(p0, q0, s0, cost0)``, the last two the projected
+    I_max and the cost at the start where they were evaluated (the table start), else
+    None."""
     if init not in _INIT_MODES:
         raise ValueError(f"init must be one of {_INIT_MODES}, got {init!r}")
     p0, q0 = lambertian_start(lights, images, sw)
     if init == "lambertian" or (init == "auto" and _is_lambertian(rmap)):
-        return p0, q0
+        return (p0, q0, None, None) if with_cost else (p0, q0)
     table = inverse_lambertian_table(rmap, lights, images.dtype)
     pt, qt = table_lookup(table, p0, q0)
-    c0, ct = candidate_costs(rmap, lights, images, sw, imax, [(p0, q0), (pt, qt)])
+    (s0, c0), (st, ct) = candidate_costs(rmap, lights, images, sw, imax, [(p0, q0), (pt, qt)], with_scale=True)
     take = jnp.isfinite(ct) & ~(ct >= c0)
-    return jnp.where(take, pt, p0), jnp.where(take, qt, q0)
+    p, q = jnp.where(take, pt, p0), jnp.where(take, qt, q0)
+    if not with_cost:
+        return p, q
+    return p, q, jnp.where(take, st, s0), jnp.where(take, ct, c0)
