@@ -389,8 +389,9 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             # suspicious pixels get the second start: not converged, or a cost well above
             # the image's typical cost both per observation and relative to the pixel's
             # brightness (the local minima of sharp lobes misfit systematically; noise
-            # alone does not put a pixel above both). Typical = median over a subsample.
-            stride = max(1, npx // 1024)
+            # alone does not put a pixel above both). Typical = median over a subsample
+            # of ~256 pixels.
+            stride = max(1, npx // 256)  # (XLA:CPU sorts slowly: ~0.15 ms for 1024)
             per_obs = first["cost"] / jnp.maximum(nobs, 1.0)
             rel = first["cost"] / jnp.maximum(scale, 1e-30)
             sub = active[::stride]
@@ -642,7 +643,8 @@ def _prepare(images, lights, imax, mask, shadow_threshold, saturation, min_light
                 "normal is not determined; use at least three non-coplanar light directions"
             )
     if mask is None:
-        mask_flat = jnp.ones(int(np.prod(shape)), bool)
+        n = int(np.prod(shape))
+        mask_flat = jnp.ones(n, bool) if _under_transformation() else _all_true(n)
     else:
         mask = jnp.asarray(mask, bool)
         if mask.shape != shape:
@@ -810,15 +812,17 @@ def solve(
     )
     # Under an outer jit the inputs may be concrete constants while everything computed
     # here is a tracer (the probe): both must be concrete for the chunked path.
-    traced = isinstance(jnp.zeros((), bool), jax.core.Tracer) or not all(
+    traced = _under_transformation() or not all(
         is_concrete(x)
         for x in jax.tree_util.tree_leaves(eqx.filter((rmap, lights, images_kn, imax, mask_flat), eqx.is_array))
     )
     npx = images_kn.shape[1]
     # The fused backend's iteration counts are traced arguments (one compilation for any
     # count); everything else in the options is static.
-    n_steps = jnp.int32(opts["max_steps"])
-    core_opts = dict(opts, max_steps=None, refine_steps=jnp.int32(refine_steps), differentiable=traced)
+    # (Cached device scalars, except under a transformation, where they would be tracers.)
+    as_int32 = jnp.int32 if traced else _int32_scalar
+    n_steps = as_int32(opts["max_steps"])
+    core_opts = dict(opts, max_steps=None, refine_steps=as_int32(int(refine_steps)), differentiable=traced)
     stat = (obs, tuple(shape), backend, imax is not None)
     single_device = devices is None or (devices != "all" and len(list(devices)) <= 1) or (
         devices == "all" and len(jax.devices()) == 1
@@ -828,7 +832,7 @@ def solve(
             _whole_split, rmap, dtype, core_opts, (lights, images_kn, mask_flat, imax_flat, n_steps), (stat,),
             top_level=False,
         )
-    if single_device and npx <= int(chunk_size) and np.mean(np.asarray(mask_flat)) >= 0.75:
+    if single_device and npx <= int(chunk_size) and (mask is None or np.mean(np.asarray(mask_flat)) >= 0.75):
         # One chunk holds the image and (nearly) every pixel is to be solved: one
         # computation from the images to the result (pixels found unusable on the way are
         # carried along, flagged and zeroed, rather than gathered out).
@@ -889,6 +893,30 @@ def _init_mode(init):
     if init not in ("auto", "lambertian", "table"):
         raise ValueError(f"solve: init must be 'auto', 'lambertian' or 'table', got {init!r}")
     return init
+
+
+def _under_transformation() -> bool:
+    """Whether ``solve`` runs under ``jit``/``grad``/``vmap`` (inputs may then be concrete
+    constants while everything computed from them is traced)."""
+    try:
+        from jax._src import core as jax_core
+
+        return not jax_core.trace_state_clean()
+    except (ImportError, AttributeError):  # pragma: no cover - other JAX versions
+        return isinstance(jnp.zeros((), bool), jax.core.Tracer)
+
+
+@functools.lru_cache(maxsize=64)
+def _int32_scalar(v: int):
+    """A device int32 scalar (cached: creating one is an eager dispatch per call; only
+    outside transformations)."""
+    return jnp.int32(v)
+
+
+@functools.lru_cache(maxsize=8)
+def _all_true(n: int):
+    """The all-true pixel mask of ``n`` pixels (cached, as ``_int32_scalar``)."""
+    return jnp.ones(n, bool)
 
 
 def _multistart_mode(m):
