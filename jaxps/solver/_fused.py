@@ -40,12 +40,12 @@ re-reads all of its inputs (``optimization_barrier`` does not stop the duplicati
 - the residuals $e_l = sR_l - I_l$ and Jacobian rows $J_l = sD_l - R_l c^\top$ are formed
   explicitly (not from expanded sums, which lose float32 precision) for $C$, $J^\top J$
   and $J^\top e$;
-- the carried state is just $(p, q, \lambda)$, the converged flag and the iteration count
-  (carrying $J^\top J$ of the accepted point made every one of a dozen loop outputs
-  recompute its share of the evaluation).
+- the carried state is $(p, q, \lambda)$, the converged flag, the iteration count and the
+  cost and $I_{\max}$ of the kept point (carrying $J^\top J$ of the accepted point made
+  every one of a dozen loop outputs recompute its share of the evaluation).
 
 Measured on the 2-core CPU (eq. 12, K = 8, 65 536 px, float32): one iteration went from
-8.0 ms (vmapped per-pixel code) to 2.5 ms.
+8.0 ms (vmapped per-pixel code) to 2.0 ms.
 """
 
 from __future__ import annotations
