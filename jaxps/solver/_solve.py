@@ -55,7 +55,7 @@ from ._fused import candidate_costs, lightsum
 from ._implicit import implicit_solution
 from ._lambertian import adjugate3_sym_entries
 from ._problem import model
-from ._start import starting_gradients
+from ._start import INIT_MODES, starting_gradients
 from ._status import Status, status_counts
 
 __all__ = ["solve", "SolveResult"]
@@ -350,10 +350,9 @@ def _solve_core(rmap, lights, images, sw, imax, active, n_iter, opts):
             """Continue the pixels of one block from where ``st`` left them, until at most
             ``stop`` of them are still iterating (or the iteration budget is spent)."""
             spent = jnp.max(jnp.where(valid, st["iters"][gi], 0))
-            # (Invalid lanes have zero weights: their cost is 0, not the gathered one.)
             new = run_on(
                 gi, valid, st["p"][gi], st["q"][gi], jnp.maximum(budget - spent, 0), stop,
-                st["s"][gi], jnp.where(valid, st["cost"][gi], 0.0),
+                st["s"][gi], st["cost"][gi],
             )
             new["iters"] = new["iters"] + st["iters"][gi]
             # The refinement starts where the previous pass stopped and LM never increases
@@ -891,8 +890,8 @@ def _gather_rows(clean, sw, imax_flat, sl):
 
 
 def _init_mode(init):
-    if init not in ("auto", "lambertian", "table"):
-        raise ValueError(f"solve: init must be 'auto', 'lambertian' or 'table', got {init!r}")
+    if init not in INIT_MODES:
+        raise ValueError(f"solve: init must be one of {INIT_MODES}, got {init!r}")
     return init
 
 

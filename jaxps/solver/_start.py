@@ -51,7 +51,8 @@ TABLE_MAX_ZENITH_DEG = 80.0
 #: Largest first-order correction of a table entry (gradient units, ~17° at the axis).
 TABLE_MAX_CORRECTION = 0.3
 
-_INIT_MODES = ("auto", "lambertian", "table")
+#: The values of ``solve(init=...)``.
+INIT_MODES = ("auto", "lambertian", "table")
 
 
 def lambertian_start(lights, images, sw):
@@ -83,11 +84,15 @@ def lambertian_start(lights, images, sw):
     return -x0 / nz, -x1 / nz
 
 
-def _bin_of(p, q, bins):
-    """Flat table bin ``(N,)`` int32 of the normals of gradients ``p, q``, and the offset
-    of the normal's ``(n_x, n_y)`` from the bin centre in bin widths."""
+def _unit_xy(p, q):
+    """``(n_x, n_y)`` of the normals of gradients ``p, q``."""
     inv = jax.lax.rsqrt(1.0 + p * p + q * q)
-    nx, ny = -p * inv, -q * inv
+    return -p * inv, -q * inv
+
+
+def _bin_of(nx, ny, bins):
+    """Flat table bin ``(N,)`` int32 of normals with components ``nx, ny``, and their
+    offset from the bin centre in bin widths."""
     fx = (nx + 1.0) * (0.5 * bins)
     fy = (ny + 1.0) * (0.5 * bins)
     bx = jnp.clip(jnp.floor(fx), 0, bins - 1)
@@ -116,8 +121,8 @@ def inverse_lambertian_table(rmap, lights, dtype, samples=None, bins=None, fill=
     ps, qs = jnp.asarray(-x / z, dtype), jnp.asarray(-y / z, dtype)
     r = model_rows(rmap, lights, ps, qs)  # (K, M)
     lit = (r > 0).astype(dtype)
-    pl, ql = lambertian_start(lights, r, lit)
-    b, off = _bin_of(pl, ql, bins)
+    ul = _unit_xy(*lambertian_start(lights, r, lit))  # the samples' estimates u
+    b, off = _bin_of(*ul, bins)
     # Per bin, the sample nearest the centre: a scatter-min of (quantised offset, index).
     big = np.iinfo(np.int32).max
     key = jnp.minimum(off * 1000.0, 2000.0).astype(jnp.int32) * m + jnp.arange(m, dtype=jnp.int32)
@@ -136,7 +141,7 @@ def inverse_lambertian_table(rmap, lights, dtype, samples=None, bins=None, fill=
     # fill passes into every consumer).
     gp, gq, ux, uy = (
         v.reshape(bins, bins)
-        for v in materialize((ps[safe], qs[safe], *(w[safe] for w in _unit_xy(pl, ql))))
+        for v in materialize((ps[safe], qs[safe], ul[0][safe], ul[1][safe]))
     )
     # ∂g/∂u by central differences between the neighbouring entries along both table axes
     # (Δg = A Δu for the two difference pairs), where both neighbours exist and the
@@ -173,25 +178,18 @@ def inverse_lambertian_table(rmap, lights, dtype, samples=None, bins=None, fill=
     return materialize(jnp.where(filled.reshape(-1, 1), rows, jnp.nan))
 
 
-def _unit_xy(p, q):
-    """``(n_x, n_y)`` of the normals of gradients ``p, q``."""
-    inv = jax.lax.rsqrt(1.0 + p * p + q * q)
-    return -p * inv, -q * inv
-
-
 def table_lookup(table, p0, q0):
     r"""The table start of pixels whose Lambertian start is ``p0, q0 (N,)``: ``(p, q)``.
 
     With the bin's entry $g_b$, its estimate $u_b$ and $A_b \approx \partial g/\partial u$,
-    the pixel's estimate $u$ gives $g = g_b + A_b(u - u_b)$ (first order in the offset within the bin; the
-    correction is limited to ``TABLE_MAX_CORRECTION`` in gradient units). The Lambertian
-    start itself where the bin is empty."""
+    the pixel's estimate $u$ gives $g = g_b + A_b(u - u_b)$ (first order in the offset
+    within the bin; the correction is limited to ``TABLE_MAX_CORRECTION`` in gradient
+    units). The Lambertian start itself where the bin is empty."""
     bins = int(round(np.sqrt(table.shape[0])))
-    b, _ = _bin_of(p0, q0, bins)
-    row = table[b]  # (N, 4): one gather
-    inv = jax.lax.rsqrt(1.0 + p0 * p0 + q0 * q0)
-    du_x = -p0 * inv - jnp.real(row[:, 1])
-    du_y = -q0 * inv - jnp.imag(row[:, 1])
+    ux, uy = _unit_xy(p0, q0)
+    row = table[_bin_of(ux, uy, bins)[0]]  # (N, 4): one gather
+    du_x = ux - jnp.real(row[:, 1])
+    du_y = uy - jnp.imag(row[:, 1])
     dp = jnp.real(row[:, 2]) * du_x + jnp.imag(row[:, 2]) * du_y
     dq = jnp.real(row[:, 3]) * du_x + jnp.imag(row[:, 3]) * du_y
     size = jnp.sqrt(dp * dp + dq * dq)
@@ -226,8 +224,8 @@ def starting_gradients(rmap, lights, images, sw, imax, init="auto", with_cost=Fa
     or None. With ``with_cost``: ``(p0, q0, s0, cost0)``, the last two the projected
     I_max and the cost at the start where they were evaluated (the table start), else
     None."""
-    if init not in _INIT_MODES:
-        raise ValueError(f"init must be one of {_INIT_MODES}, got {init!r}")
+    if init not in INIT_MODES:
+        raise ValueError(f"init must be one of {INIT_MODES}, got {init!r}")
     p0, q0 = lambertian_start(lights, images, sw)
     if init == "lambertian" or (init == "auto" and _is_lambertian(rmap)):
         return (p0, q0, None, None) if with_cost else (p0, q0)
