@@ -60,21 +60,24 @@ def _err(msg: str) -> None:
     print(f"jaxps: error: {' '.join(str(msg).splitlines())}", file=sys.stderr)
 
 
-def check_output(path, force: bool) -> Path:
+def check_output(path, force: bool, inputs=()) -> Path:
     """Fail early (before any long computation) if ``path`` may not be written.
 
-    **Raises** `OutputExistsError` for an existing non-empty directory without ``force`` or
-    one that jaxps did not write; `jaxps.io.DataError` for other problems.
+    ``inputs``: the paths the command reads; an output that is one of them or contains one is
+    refused, with or without ``force`` (replacing it would delete the input).
+
+    **Raises** `OutputExistsError` for an existing non-empty directory without ``force``, one
+    that jaxps did not write, a data folder, one holding files of the user's, or the input;
+    `jaxps.io.DataError` for other problems.
     """
-    from .io import DataError, check_output_dir
+    from .io import OutputRefusedError, check_not_input, check_output_dir
 
     p = Path(path)
     try:
+        check_not_input(p, [i for i in inputs if i is not None])
         return check_output_dir(p, overwrite=force)
-    except DataError as e:
-        if p.is_dir():
-            raise OutputExistsError(str(e)) from None
-        raise
+    except OutputRefusedError as e:
+        raise OutputExistsError(str(e)) from None
 
 
 def _check_output_file(path, force: bool) -> Path:
@@ -277,7 +280,8 @@ def _cmd_solve(args) -> int:
     if args.chunk_size < 1:
         raise UsageError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     rmap = None if args.map == "auto" else _map_from_name(args.map)
-    check_output(args.out, args.force)  # before the long part
+    # before the long part; never into (or above) what this run reads
+    check_output(args.out, args.force, inputs=(args.data, args.lights, args.mask))
 
     images, lights, mask, gt, layout = _load_folder(args)
     colour = images.ndim == 4
@@ -584,7 +588,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # --help, --version (0) or a usage error (2)
         return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
     debug = getattr(args, "debug", False)
-    from .io import DataError
+    from .io import DataError, OutputRefusedError
 
     try:
         return int(args.func(args))
@@ -594,10 +598,10 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             traceback.print_exception(e)
         msg = str(e)
-        if isinstance(e, DataError):
-            code = EXIT_DATA
-        elif isinstance(e, OutputExistsError):
+        if isinstance(e, OutputExistsError | OutputRefusedError):
             code = EXIT_OUTPUT_EXISTS
+        elif isinstance(e, DataError):
+            code = EXIT_DATA
         elif isinstance(e, UsageError):
             code = EXIT_USAGE
         elif isinstance(e, KeyboardInterrupt):

@@ -198,6 +198,52 @@ def test_force_never_replaces_foreign_directory(tmp_path, diligent_dir, capsys):
     assert (out / "thesis.tex").read_text() == "precious"
 
 
+def test_force_never_deletes_input_data(tmp_path, scene, capsys):
+    """The data-loss cases: ``--out`` on the data folder itself, on a folder above it, on a
+    jaxps-rendered dataset, on an earlier output the user added files to. Each is refused with
+    exit code 4 and one line, and every input byte stays."""
+    images, lights, mask, normals = scene
+    data = tmp_path / "sets" / "ball"
+    jio.write_diligent(data, images[:, :8, :8], lights, mask=mask[:8, :8], bit_depth=16)
+    before = {p.name: p.read_bytes() for p in data.iterdir()}
+    other = tmp_path / "other"
+    jio.write_diligent(other, images[:, :8, :8], lights, bit_depth=8)
+    for out, why in ((data, "input"), (data.parent, "input"), (other, "dataset")):
+        argv = ["solve", str(data), "--map", "lambertian", "--out", str(out), "--force", "-q"]
+        assert cli.main(argv) == cli.EXIT_OUTPUT_EXISTS
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0], err
+    assert {p.name: p.read_bytes() for p in data.iterdir()} == before
+    assert (other / "001.png").exists()
+    # an earlier output with a file of the user's in it: refused, the file named and kept
+    res = tmp_path / "res"
+    argv = ["solve", str(data), "--map", "lambertian", "--out", str(res), "-q",
+            "--integrate", "none"]
+    assert cli.main(argv) == 0
+    (res / "figure.pdf").write_text("mine")
+    assert cli.main(argv + ["--force"]) == cli.EXIT_OUTPUT_EXISTS
+    assert "figure.pdf" in capsys.readouterr().err
+    assert (res / "figure.pdf").read_text() == "mine"
+    (res / "figure.pdf").unlink()
+    assert cli.main(argv + ["--force"]) == 0  # only its own files: replaced
+
+
+def test_output_appearing_during_the_run_exits_4(tmp_path, diligent_dir, monkeypatch, capsys):
+    """The loser of two runs on one ``--out`` exits 4 (the output exists), not 3."""
+    out = tmp_path / "race"
+    real = jio.write_results
+
+    def racing(path, *a, **k):
+        real(path, np.zeros((2, 2, 3)), mesh=None)  # the other run wins
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(jio, "write_results", racing)
+    argv = ["solve", str(diligent_dir), "--map", "lambertian", "--out", str(out), "-q",
+            "--integrate", "none"]
+    assert cli.main(argv) == cli.EXIT_OUTPUT_EXISTS
+    assert "not empty" in capsys.readouterr().err
+
+
 def _truncate_png(d: Path):
     f = d / "003.png"
     f.write_bytes(f.read_bytes()[:200])

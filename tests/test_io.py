@@ -565,11 +565,20 @@ def test_writers_refuse_overwrite_and_force(tmp_path):
     n, est, mask = _results()
     out = tmp_path / "res"
     jio.write_results(out, est, mask=mask)
-    (out / "extra.txt").write_text("old")
     e = _raises_naming(lambda: jio.write_results(out, est), "res", match="--force")
-    assert "not empty" in str(e) and (out / "extra.txt").exists()
-    jio.write_results(out, est, overwrite=True)  # replaces the whole old output
-    assert not (out / "extra.txt").exists() and (out / "normals.npy").exists()
+    assert "not empty" in str(e)
+    jio.write_results(out, est, mask=None, overwrite=True)  # replaces the whole old output
+    assert (out / "normals.npy").exists()
+    # a file the user put into an earlier output is never deleted: refused, named
+    (out / "extra.txt").write_text("mine")
+    e = _raises_naming(lambda: jio.write_results(out, est, overwrite=True), "res",
+                       match="extra.txt")
+    assert isinstance(e, jio.OutputRefusedError)
+    assert (out / "extra.txt").read_text() == "mine" and (out / "normals.npy").exists()
+    (out / "extra.txt").unlink()
+    (out / "notes").mkdir()  # a sub-folder too
+    _raises_naming(lambda: jio.write_results(out, est, overwrite=True), "res", match="notes")
+    (out / "notes").rmdir()
     # a non-empty directory that jaxps did not write is never deleted, even with --force
     mine = tmp_path / "mine"
     mine.mkdir()
@@ -586,6 +595,72 @@ def test_writers_refuse_overwrite_and_force(tmp_path):
     # write_diligent follows the same rule
     _raises_naming(lambda: jio.write_diligent(out, np.zeros((3, 8, 10)), _lights()[:3]), "res",
                    match="--force")
+
+
+def test_force_never_replaces_a_dataset_or_the_other_kind(tmp_path):
+    """A folder written by `write_diligent` is input data: no results writer replaces it, and
+    `write_diligent` does not replace results (the marker records the kind and the files)."""
+    n, est, mask = _results()
+    data = tmp_path / "data"
+    imgs = np.full((3, 3, 3), 0.5)
+    jio.write_diligent(data, imgs, _lights()[:3])
+    before = {p.name: p.read_bytes() for p in data.iterdir()}
+    marker = json.loads((data / ".jaxps-output").read_text())
+    assert marker["kind"] == "dataset" and "001.png" in marker["files"]
+    e = _raises_naming(lambda: jio.write_results(data, est, overwrite=True), "data",
+                       match="dataset")
+    assert isinstance(e, jio.OutputRefusedError)
+    assert {p.name: p.read_bytes() for p in data.iterdir()} == before
+    with pytest.raises(jio.OutputRefusedError, match="dataset"):
+        jio.check_output_dir(data, overwrite=True)
+    # a dataset may replace its own kind, holding only its own files
+    jio.write_diligent(data, imgs * 0.5, _lights()[:3], overwrite=True)
+    assert (data / "001.png").read_bytes() != before["001.png"]
+    res = tmp_path / "res"
+    jio.write_results(res, est)
+    _raises_naming(lambda: jio.write_diligent(res, imgs, _lights()[:3], overwrite=True), "res",
+                   match="results")
+    assert (res / "normals.npy").exists()
+
+
+def test_marker_of_earlier_versions_and_broken_markers(tmp_path):
+    n, est, mask = _results()
+    # the plain-text marker of earlier versions: replaceable while it holds only result files
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / ".jaxps-output").write_text("written by jaxps; replaceable with --force\n")
+    (old / "normals.npy").write_bytes(b"x")
+    jio.write_results(old, est, overwrite=True)
+    assert np.load(old / "normals.npy").shape == est.shape
+    # ... but not an old-marker folder with input data in it (what write_diligent used to write)
+    olddata = tmp_path / "olddata"
+    olddata.mkdir()
+    (olddata / ".jaxps-output").write_text("written by jaxps; replaceable with --force\n")
+    for f in ("001.png", "filenames.txt", "light_directions.txt"):
+        (olddata / f).write_text("data")
+    _raises_naming(lambda: jio.write_results(olddata, est, overwrite=True), "olddata",
+                   match="001.png")
+    assert (olddata / "001.png").read_text() == "data"
+    # a damaged marker is never taken as permission
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / ".jaxps-output").write_text("{not json")
+    (bad / "normals.npy").write_bytes(b"x")
+    _raises_naming(lambda: jio.write_results(bad, est, overwrite=True), "bad", match="marker")
+    assert (bad / "normals.npy").read_bytes() == b"x"
+
+
+def test_check_not_input(tmp_path):
+    data = tmp_path / "a" / "data"
+    data.mkdir(parents=True)
+    for out in (data, tmp_path / "a", tmp_path, data / ".." / "data"):
+        with pytest.raises(jio.OutputRefusedError, match="input"):
+            jio.check_not_input(out, [data])
+    (tmp_path / "link").symlink_to(data)
+    with pytest.raises(jio.OutputRefusedError, match="input"):
+        jio.check_not_input(tmp_path / "link", [data])
+    jio.check_not_input(data / "results", [data])  # inside the input: deletes nothing of it
+    jio.check_not_input(tmp_path / "b", [data])
 
 
 def test_failed_write_leaves_nothing(tmp_path):

@@ -18,6 +18,7 @@ from ._diligent import Dataset as Dataset
 from ._diligent import load_diligent as load_diligent
 from ._diligent import write_diligent as write_diligent
 from ._errors import DataError as DataError
+from ._errors import OutputRefusedError as OutputRefusedError
 from ._images import IMAGE_EXTENSIONS as IMAGE_EXTENSIONS
 from ._images import channel_albedo as channel_albedo
 from ._images import load_images as load_images
@@ -33,6 +34,7 @@ from ._maps import encode_normal_map as encode_normal_map
 from ._writers import OutputDir as OutputDir
 from ._writers import angular_error_stats as angular_error_stats
 from ._writers import atomic_write_bytes as atomic_write_bytes
+from ._writers import check_not_input as check_not_input
 from ._writers import check_output_dir as check_output_dir
 from ._writers import write_results as write_results
 
@@ -42,9 +44,11 @@ __all__ = [
     "IMAGE_EXTENSIONS",
     "LightFile",
     "OutputDir",
+    "OutputRefusedError",
     "angular_error_stats",
     "atomic_write_bytes",
     "channel_albedo",
+    "check_not_input",
     "check_output_dir",
     "decode_normal_map",
     "divide_intensities",

@@ -247,8 +247,9 @@ def write_diligent(
 
     **Arguments:**
 
-    - ``directory``: target folder (written as by `OutputDir`: refused if it exists and is
-      not empty, unless ``overwrite=True``).
+    - ``directory``: target folder (written as by `OutputDir` of kind ``"dataset"``: refused if
+      it exists and is not empty, unless ``overwrite=True`` and it is a dataset this function
+      wrote, holding only its own files; a results folder is never replaced).
     - ``images``: ``(K, H, W)`` grey or ``(K, H, W, 3)`` RGB, values in ``[0, 1]``; stored as
       ``001.png``... with ``round(v · (2^bit_depth − 1))``.
     - ``lights``: ``(K, 3)`` directions (normalised on writing), SPEC frame.
@@ -297,7 +298,7 @@ def write_diligent(
             raise ValueError(f"write_diligent: normals_gt must be {(h, w, 3)}, got {n.shape}")
     width = max(3, len(str(k)))
     names = [f"{i + 1:0{width}d}.png" for i in range(k)]
-    with OutputDir(directory, overwrite=overwrite) as out:
+    with OutputDir(directory, overwrite=overwrite, kind="dataset") as out:
         for name, img in zip(names, q):
             out.write_png(name, img)
         out.write_text("filenames.txt", "".join(f"{s}\n" for s in names))

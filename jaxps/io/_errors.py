@@ -1,10 +1,10 @@
-"""The one exception type of `jaxps.io`."""
+"""The exception types of `jaxps.io`: `DataError` and its output-side case `OutputRefusedError`."""
 
 from __future__ import annotations
 
 import os
 
-__all__ = ["DataError"]
+__all__ = ["DataError", "OutputRefusedError"]
 
 
 class DataError(ValueError):
@@ -33,3 +33,12 @@ class DataError(ValueError):
 
     def __reduce__(self):  # keep pickling (multiprocessing) working with the custom __init__
         return (type(self), (self.path, self.problem, self.fix))
+
+
+class OutputRefusedError(DataError):
+    """An output path exists (or is the input) and may not be written or replaced.
+
+    A `DataError` (same one-line message), told apart so that the command line exits with
+    code 4 ("the output exists and was not replaced") rather than 3, also when the output
+    appears only while a run is writing (two runs on one ``--out``).
+    """

@@ -10,9 +10,20 @@ same directory, ``fsync``, ``os.replace``).
 
 **Overwriting.** An existing non-empty target is refused unless ``overwrite=True`` (the CLI's
 ``--force``). With ``overwrite=True`` the whole old directory is replaced (its files do not
-linger next to the new ones) — but only if it was written by jaxps, recognised by the marker file
-``.jaxps-output`` that every `OutputDir` writes; any other non-empty directory is never deleted.
-The swap renames the old directory aside, renames the new one in and then deletes the old one.
+linger next to the new ones) — but only when all three hold:
+
+1. it was written by jaxps: it holds the marker file ``.jaxps-output``, a small JSON manifest
+   ``{"kind": ..., "files": [...]}`` that every `OutputDir` writes last;
+2. it is of the same *kind*: ``"results"`` (`write_results`, ``jaxps solve``) replaces only
+   results, ``"dataset"`` (`write_diligent`) only datasets — so ``--force`` never deletes a
+   data folder, even one jaxps rendered;
+3. it holds nothing but the files of its manifest: a file the user added (notes, a figure, a
+   sub-folder) makes the replacement fail with an error that names it, and nothing is deleted.
+
+A marker of jaxps before manifests (plain text) counts as a results manifest listing every file
+`write_results` can write. The swap renames the old directory aside, renames the new one in and
+then deletes the old one. Callers that also read input (the CLI) must in addition refuse an
+output that is, or contains, the input (`check_not_input`).
 
 **Files of** `write_results` (all arrays in the SPEC §1 frame, row 0 = top of the image):
 
@@ -43,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._errors import DataError
+from ._errors import DataError, OutputRefusedError
 from ._maps import depth_to_uint16, encode_normal_map
 from ._png import encode_png
 
@@ -51,6 +62,7 @@ __all__ = [
     "MARKER",
     "OutputDir",
     "check_output_dir",
+    "check_not_input",
     "atomic_write_bytes",
     "angular_error_stats",
     "write_results",
@@ -61,30 +73,113 @@ __all__ = [
 MARKER = ".jaxps-output"
 
 
-def check_output_dir(path: str | os.PathLike, *, overwrite: bool = False) -> Path:
-    """Check that ``path`` may be (over)written as an output directory; call it before long
-    computations to fail early. Rules in the module docstring.
+#: Output kinds and what the manifest of each is called in messages.
+KINDS = {"results": "jaxps results", "dataset": "jaxps dataset (input data)"}
 
-    **Returns** the path. **Raises** `DataError` (with the ``--force`` hint where it helps).
+#: Every file `write_results` can write: the manifest of a marker without one (jaxps < 0.2).
+_LEGACY_RESULT_FILES = frozenset({
+    "normals.npy", "normals.png", "imax.npy", "albedo.npy", "depth.npy", "depth.png",
+    "mesh.ply", "mesh.obj", "status.npy", "error_deg.npy", "summary.json",
+})
+
+
+def _read_marker(p: Path) -> tuple[str, frozenset[str]] | None:
+    """``(kind, files)`` from the marker of directory ``p``; ``None`` if it has none.
+
+    An unreadable or malformed marker yields kind ``"unknown"`` (never replaceable)."""
+    f = p / MARKER
+    if not f.is_file() or f.is_symlink():
+        return None
+    try:
+        text = f.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return "unknown", frozenset()
+    if text.startswith("written by jaxps"):  # the plain-text marker of earlier versions
+        return "results", _LEGACY_RESULT_FILES
+    try:
+        m = json.loads(text)
+        kind, files = m["kind"], m["files"]
+        if not (isinstance(kind, str) and isinstance(files, list)
+                and all(isinstance(x, str) for x in files)):
+            raise TypeError
+    except (ValueError, KeyError, TypeError):
+        return "unknown", frozenset()
+    return kind, frozenset(files)
+
+
+def _names(items, most: int = 5) -> str:
+    items = sorted(items)
+    more = f" and {len(items) - most} more" if len(items) > most else ""
+    return ", ".join(items[:most]) + more
+
+
+def check_output_dir(
+    path: str | os.PathLike, *, overwrite: bool = False, kind: str = "results"
+) -> Path:
+    """Check that ``path`` may be (over)written as an output directory of ``kind``
+    (``"results"`` or ``"dataset"``); call it before long computations to fail early. Rules in
+    the module docstring.
+
+    **Returns** the path. **Raises** `OutputRefusedError` (a `DataError`, with the ``--force`` hint where it helps).
     """
+    if kind not in KINDS:
+        raise ValueError(f"check_output_dir: kind must be one of {sorted(KINDS)}, got {kind!r}")
     p = Path(path)
     if os.path.lexists(p) and not p.is_dir():
-        raise DataError(p, "exists and is not a directory", "choose another output path")
+        raise OutputRefusedError(p, "exists and is not a directory", "choose another output path")
     if p.is_dir() and any(p.iterdir()):
         if not overwrite:
-            raise DataError(
+            raise OutputRefusedError(
                 p,
                 "output directory exists and is not empty",
                 "choose another directory, or pass --force (overwrite=True) to replace it",
             )
-        if not (p / MARKER).exists():
-            raise DataError(
+        marker = _read_marker(p)
+        if marker is None:
+            raise OutputRefusedError(
                 p,
                 f"is not empty and was not written by jaxps (no {MARKER} file), so it is not "
                 "replaced even with --force",
                 "choose another directory or empty it yourself",
             )
+        old_kind, manifest = marker
+        if old_kind != kind:
+            what = KINDS.get(old_kind, f"folder with an unreadable {MARKER} marker")
+            raise OutputRefusedError(
+                p,
+                f"is a {what}, so it is not replaced by {KINDS[kind]} even with --force",
+                "choose another directory",
+            )
+        foreign = {e.name for e in p.iterdir() if e.name != MARKER} - manifest
+        foreign |= {e.name for e in p.iterdir() if e.name in manifest and not e.is_file()}
+        if foreign:
+            raise OutputRefusedError(
+                p,
+                f"holds files jaxps did not write there ({_names(foreign)}), so it is not "
+                "replaced even with --force",
+                "move those files out, or choose another directory",
+            )
     return p
+
+
+def check_not_input(
+    out: str | os.PathLike, inputs: list[str | os.PathLike] | tuple
+) -> None:
+    """Refuse an output directory that is one of ``inputs`` or contains one of them (replacing
+    it would delete the input). Symbolic links are resolved.
+
+    **Raises** `OutputRefusedError` naming the input.
+    """
+    o = Path(out).resolve()
+    for i in inputs:
+        ip = Path(i).resolve()
+        if ip == o or o in ip.parents:
+            rel = "is" if ip == o else "contains"
+            raise OutputRefusedError(
+                out,
+                f"the output directory {rel} the input {i}, which writing it would delete",
+                "choose an output directory outside the input data",
+            )
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -117,29 +212,37 @@ class OutputDir:
     ```
 
     **Arguments:** ``path`` the target directory (parents are created); ``overwrite`` replace
-    an existing jaxps output directory (the CLI's ``--force``).
+    an existing jaxps output directory of the same ``kind`` (the CLI's ``--force``);
+    ``kind`` ``"results"`` (default) or ``"dataset"`` (input data such as `write_diligent`'s),
+    recorded in the marker with the list of files written.
 
     The existence check runs on entering and again before the final rename. File names must be
     plain names (no directories) and may not start with a dot.
     """
 
-    def __init__(self, path: str | os.PathLike, *, overwrite: bool = False):
+    def __init__(
+        self, path: str | os.PathLike, *, overwrite: bool = False, kind: str = "results"
+    ):
+        if kind not in KINDS:
+            raise ValueError(f"OutputDir: kind must be one of {sorted(KINDS)}, got {kind!r}")
         self.path = Path(path)
         self.overwrite = bool(overwrite)
+        self.kind = kind
         self.files: list[str] = []
         self._stage: Path | None = None
 
     # -- context protocol ---------------------------------------------------------------------
     def __enter__(self) -> OutputDir:
-        check_output_dir(self.path, overwrite=self.overwrite)
+        check_output_dir(self.path, overwrite=self.overwrite, kind=self.kind)
         target = Path(os.path.abspath(self.path))
         if target.parent == target:
-            raise DataError(self.path, "cannot use a filesystem root as output directory", "")
+            raise OutputRefusedError(
+                self.path, "cannot use a filesystem root as output directory", ""
+            )
         target.parent.mkdir(parents=True, exist_ok=True)
         self._target = target
         self._stage = target.parent / f".{target.name}.tmp-{secrets.token_hex(4)}"
         os.mkdir(self._stage)
-        atomic_write_bytes(self._stage / MARKER, b"written by jaxps; replaceable with --force\n")
         self.files = []
         return self
 
@@ -156,11 +259,15 @@ class OutputDir:
         return False
 
     def _commit(self, stage: Path) -> None:
+        manifest = {"kind": self.kind, "files": sorted(self.files),
+                    "note": "written by jaxps; --force replaces only these files"}
+        atomic_write_bytes(stage / MARKER, (json.dumps(manifest, indent=1) + "\n").encode())
         target = self._target
         if not os.path.lexists(target):
             os.replace(stage, target)
             return
-        check_output_dir(self.path, overwrite=self.overwrite)  # it may have appeared meanwhile
+        # it may have appeared (or been changed) meanwhile
+        check_output_dir(self.path, overwrite=self.overwrite, kind=self.kind)
         backup = target.parent / f".{target.name}.old-{secrets.token_hex(4)}"
         os.replace(target, backup)
         try:
