@@ -20,6 +20,7 @@ from . import uniqueness as uniqueness
 from .solver import LambertianResult as LambertianResult
 from .solver import SolveResult as SolveResult
 from .solver import Status as Status
+from .solver import enable_compilation_cache as enable_compilation_cache
 from .solver import lambertian_ls as lambertian_ls
 from .solver import solve as solve
 

@@ -470,6 +470,16 @@ def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show the full traceback on errors")
+    common.add_argument(
+        "--cache-dir", default=argparse.SUPPRESS, metavar="DIR",
+        help="JAX's persistent compilation cache (default: $JAXPS_CACHE_DIR, else "
+             "~/.cache/jaxps/jax): later runs load the compiled solver instead of compiling "
+             "it again",
+    )
+    common.add_argument(
+        "--no-cache", action="store_true", default=argparse.SUPPRESS,
+        help="do not use the persistent compilation cache (also: JAXPS_NO_COMPILATION_CACHE=1)",
+    )
 
     p = argparse.ArgumentParser(
         prog="jaxps",
@@ -579,6 +589,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _enable_cache(path) -> None:
+    """The persistent compilation cache, on by default for the command line (a cache that
+    cannot be created only costs the compile time: warned, never fatal)."""
+    from .solver import enable_compilation_cache
+
+    try:
+        enable_compilation_cache(path)
+    except OSError as e:
+        print(f"jaxps: warning: compilation cache not used ({e})", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``jaxps`` with ``argv`` (default ``sys.argv[1:]``); **returns** the exit code
     (`EXIT_CODES`)."""
@@ -589,6 +610,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
     debug = getattr(args, "debug", False)
     from .io import DataError, OutputRefusedError
+
+    if not getattr(args, "no_cache", False):
+        _enable_cache(getattr(args, "cache_dir", None))
 
     try:
         return int(args.func(args))

@@ -20,7 +20,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .geometry import angles_from_unit
 
-__all__ = ["from_angles", "ring", "validate", "to_angles", "is_concrete"]
+__all__ = ["from_angles", "ring", "dome", "validate", "to_angles", "is_concrete"]
 
 
 def is_concrete(x) -> bool:
@@ -78,6 +78,24 @@ def ring(k: int, zenith_deg: float, azimuth0_deg: float = 0.0) -> Float[Array, "
         raise ValueError(f"ring: k must be a positive integer, got {k!r}")
     az = azimuth0_deg + 360.0 * np.arange(int(k)) / int(k)
     return from_angles(zenith_deg, az)
+
+
+def dome(k: int, max_zenith_deg: float = 50.0) -> Float[Array, "k 3"]:
+    r"""``k`` lights spread evenly over the cap of zenith ≤ ``max_zenith_deg``: a
+    DiLiGenT-like light dome (DiLiGenT: 96 lights, zenith up to about 50°).
+
+    Fibonacci (golden-angle) spiral on the cap: light $j$ has
+    $\cos	heta_j = 1 - rac{j + 1/2}{k}(1 - \cos	heta_{\max})$ (equal cap area per light)
+    and azimuth $\phi_j = j \cdot 180°(3 - \sqrt 5)$.
+    """
+    if int(k) != k or k < 1:
+        raise ValueError(f"dome: k must be a positive integer, got {k!r}")
+    if not 0.0 < float(max_zenith_deg) < 90.0:
+        raise ValueError(f"dome: max_zenith_deg must lie in (0, 90), got {max_zenith_deg!r}")
+    j = np.arange(int(k)) + 0.5
+    cos_t = 1.0 - j / int(k) * (1.0 - np.cos(np.deg2rad(max_zenith_deg)))
+    az = np.rad2deg(np.arange(int(k)) * np.pi * (3.0 - np.sqrt(5.0)))
+    return from_angles(np.rad2deg(np.arccos(cos_t)), az)
 
 
 def to_angles(lights: Float[Array, "K 3"]) -> tuple[Array, Array]:

@@ -9,11 +9,17 @@ into ``jax_numpy_rank_promotion="raise"`` (``pytestmark = pytest.mark.usefixture
 from __future__ import annotations
 
 import itertools
+import os
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-import pytest
+# The command line turns on JAX's persistent compilation cache by default; the tests call it
+# in-process and in subprocesses, and must neither write to the user's cache directory nor
+# depend on what is in it (test_cli checks the cache itself, in a directory of its own).
+os.environ.setdefault("JAXPS_NO_COMPILATION_CACHE", "1")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture(params=["float32", "float64"])

@@ -244,6 +244,36 @@ def test_output_appearing_during_the_run_exits_4(tmp_path, diligent_dir, monkeyp
     assert "not empty" in capsys.readouterr().err
 
 
+def test_persistent_compilation_cache(tmp_path, diligent_dir, monkeypatch):
+    """The command line stores its compilations in the persistent cache by default (a
+    directory of ours here; ``JAXPS_CACHE_DIR`` or ``--cache-dir``), and not with
+    ``--no-cache`` or ``JAXPS_NO_COMPILATION_CACHE=1``."""
+    import os
+
+    cache = tmp_path / "cache"
+    env = {k: v for k, v in os.environ.items() if k != "JAXPS_NO_COMPILATION_CACHE"}
+    env["JAXPS_CACHE_DIR"] = str(cache)
+    exe = _console_script()
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "jaxps.cli"]
+    r = subprocess.run(cmd + ["solve", str(diligent_dir), "--map", "lambertian", "--out",
+                              str(tmp_path / "o1"), "-q", "--integrate", "none"],
+                       capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr
+    entries = [p for p in cache.rglob("*") if p.is_file()]
+    assert len(entries) >= 1
+    # In-process: which directory is enabled, and none with --no-cache or the variable.
+    calls = []
+    monkeypatch.setattr(jaxps.solver, "enable_compilation_cache", lambda p=None: calls.append(p))
+    argv = ["solve", str(tmp_path / "missing"), "--map", "lambertian", "--out", str(tmp_path / "o")]
+    assert cli.main(argv + ["--cache-dir", str(cache)]) == cli.EXIT_DATA
+    assert cli.main(argv + ["--no-cache"]) == cli.EXIT_DATA
+    assert calls == [str(cache)]
+    monkeypatch.undo()
+    monkeypatch.setenv("JAXPS_NO_COMPILATION_CACHE", "1")
+    assert jaxps.enable_compilation_cache(tmp_path / "other") is None
+    assert not (tmp_path / "other").exists()
+
+
 def _truncate_png(d: Path):
     f = d / "003.png"
     f.write_bytes(f.read_bytes()[:200])

@@ -69,6 +69,22 @@ def test_ring_bad_k(k):
         lights.ring(k, 30.0)
 
 
+@pytest.mark.parametrize("k", [1, 12, 96])
+def test_dome_covers_the_cap_evenly(x64, k):
+    rig = np.asarray(lights.dome(k, 50.0))
+    assert rig.shape == (k, 3)
+    np.testing.assert_allclose(np.linalg.norm(rig, axis=1), 1.0, atol=1e-12)
+    zen = np.degrees(np.arccos(rig[:, 2]))
+    assert zen.max() < 50.0 and zen.min() >= 0.0
+    # equal cap area per light: cos θ falls in equal steps of (1 - cos 50°)/k
+    step = (1.0 - np.cos(np.deg2rad(50.0))) / k
+    np.testing.assert_allclose(-np.diff(rig[:, 2]), step, atol=1e-12)
+    if k >= 12:  # spread in azimuth: the mean direction is near the axis
+        assert np.linalg.norm(rig[:, :2].mean(axis=0)) < 0.05
+    with pytest.raises(ValueError, match="max_zenith_deg"):
+        lights.dome(k, 95.0)
+
+
 def test_validate_passes_and_renormalises(x64):
     rig = lights.from_angles(25.0, [0.0, 120.0, -120.0])
     out = lights.validate(rig)

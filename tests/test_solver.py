@@ -16,7 +16,9 @@ import pytest
 import jaxps
 from jaxps import reflectance as rf
 from jaxps.geometry import angular_error_deg, unit_from_angles
-from jaxps.solver import _solve as solve_module
+from jaxps import _xla
+from jaxps.solver import _core as core_module
+from jaxps.solver import _dispatch, _evaluate, _multistart, _problem, _start
 
 N_PIX = 2000
 
@@ -236,14 +238,82 @@ def test_chunks_reuse_one_compilation(rig8):
     images = jaxps.render(normals, rig8, rmap, imax=imax)
     calls = []
     jaxps.solve(images[:, :300], rig8, rmap, chunk_size=256, multistart=False)
-    before = solve_module.TRACE_COUNT
+    before = core_module.TRACE_COUNT
     res = jaxps.solve(
         images, rig8, rmap, chunk_size=256, multistart=False, progress=lambda d, t: calls.append((d, t))
     )
-    assert solve_module.TRACE_COUNT == before  # 3 chunks, no new compilation
+    assert core_module.TRACE_COUNT == before  # 3 chunks, no new compilation
     assert calls == [(256, 700), (512, 700), (700, 700)]
     ref = jaxps.solve(images, rig8, rmap, chunk_size=1024, multistart=False)
     np.testing.assert_allclose(np.asarray(res.normals), np.asarray(ref.normals), atol=1e-5)
+
+
+def test_new_image_sizes_and_rigs_reuse_the_compilation():
+    """Images up to a bucket of 16 384 pixels share one compiled chunk: a second solve on
+    another size, mask or rig of the same K traces nothing new."""
+    rmap = rf.tagare_eq12()
+    normals, imax = random_normals(5000, seed=8)
+    rig = jaxps.lights.dome(12, 50.0)
+    images = jaxps.render(normals, rig, rmap, imax=imax)
+    first = jaxps.solve(images[:, :3000], rig, rmap)
+    before = core_module.TRACE_COUNT
+    other = jaxps.solve(images.reshape(12, 50, 100), rig, rmap)  # another size and shape
+    rig2 = jaxps.lights.dome(12, 40.0)
+    again = jaxps.solve(jaxps.render(normals[:4000], rig2, rmap, imax=imax[:4000]), rig2, rmap,
+                        mask=np.arange(4000) % 3 > 0)
+    assert core_module.TRACE_COUNT == before
+    assert other.normals.shape == (50, 100, 3) and again.normals.shape == (4000, 3)
+    err = np.asarray(angular_error_deg(other.normals.reshape(-1, 3), normals))
+    assert np.median(err) < 0.01
+    np.testing.assert_allclose(np.asarray(first.normals), np.asarray(other.normals).reshape(-1, 3)[:3000],
+                               atol=1e-5)
+    assert np.all(np.asarray(again.status)[np.arange(4000) % 3 == 0] == int(jaxps.Status.MASKED))
+
+
+def _count_equations(jaxpr) -> int:
+    """Equations of a jaxpr, those of every sub-jaxpr (loops, conditionals, calls) included."""
+    from jax.extend import core as jex_core
+
+    def subs(v):
+        if isinstance(v, jex_core.ClosedJaxpr):
+            yield v.jaxpr
+        elif isinstance(v, jex_core.Jaxpr):
+            yield v
+        elif isinstance(v, (list, tuple)):
+            for x in v:
+                yield from subs(x)
+
+    total = len(jaxpr.eqns)
+    for eqn in jaxpr.eqns:
+        for v in eqn.params.values():
+            total += sum(_count_equations(j) for j in subs(v))
+    return total
+
+
+def test_traced_solver_size_does_not_grow_with_the_lights():
+    """The compiled chunk is the same program for any number of lights: its jaxpr (all
+    sub-jaxprs counted) is identical for K = 16, 96 and 200 (blocks of 8 lights in a loop),
+    and K = 3 or 8 (one block, unrolled sums over up to 8 rows; K ≤ 4 also takes the
+    every-pixel second start) differ from it by a constant, not a factor (the lights
+    unrolled in Python made it grow ~30× from K = 3 to 96)."""
+    from jaxps.solver._options import SolverOptions
+
+    rmap = rf.tagare_eq12()
+    opts = SolverOptions.resolve(f64=False)
+
+    def count(k):
+        lights = jnp.asarray(jaxps.lights.dome(k, 50.0))
+        images = jnp.ones((k, 256), jnp.float32)
+        jaxpr = jax.make_jaxpr(
+            lambda im: _dispatch._chunk(rmap, lights, im, jnp.ones(256, bool), None,
+                                        jnp.float32(1e-3), jnp.float32(jnp.inf), jnp.int32(12),
+                                        jnp.int32(36), opts, 3)
+        )(images)
+        return _count_equations(jaxpr.jaxpr)
+
+    c3, c8, c16, c96, c200 = (count(k) for k in (3, 8, 16, 96, 200))
+    assert c16 == c96 == c200
+    assert abs(c96 - c8) < 0.1 * c96 and abs(c96 - c3) < 0.3 * c96, (c3, c8, c96)
 
 
 def test_gradients_match_finite_differences_float64(x64):
@@ -404,7 +474,7 @@ def test_alternative_starts_match_the_angle_formula():
     zen = np.concatenate([rng.uniform(0.0, np.deg2rad(80.0), 200), [0.0, np.deg2rad(74.0)]])
     azi = np.concatenate([rng.uniform(-np.pi, np.pi, 200), [0.0, 1.0]])
     p, q = -np.tan(zen) * np.cos(azi), -np.tan(zen) * np.sin(azi)
-    cands = solve_module._alt_starts(jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32), jnp.float32)
+    cands = _multistart.alternative_starts(jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32))
     assert len(cands) == 11
     for (cp, cq), off in zip(cands[:6], (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0)):
         t = np.tan(np.clip(zen + np.deg2rad(off), 0.0, np.deg2rad(75.0)))
@@ -422,24 +492,32 @@ def test_inverse_lambertian_table_start(rig8):
     """The table start undoes most of the forescatter lobe's distortion of the Lambertian
     estimate (eq. 12, 8 lights at 40°: median 7.5° → < 0.5°, worst 23° → < 6°), never has a
     higher cost than the Lambertian start, and is the Lambertian start for Lambertian maps."""
-    from jaxps.solver import _fused, _start
-
     normals, imax = random_normals(4000, seed=11)
     rmap = rf.tagare_eq12()
     images = jaxps.render(normals, rig8, rmap, imax=imax)
     sw = (images > 0).astype(images.dtype)
 
     def err(pq):
-        n = jnp.stack(solve_module._normal_soa(*pq), axis=-1)
+        n = jnp.stack(_problem.normal_from_gradient(*pq), axis=-1)
         return np.asarray(angular_error_deg(n, normals))
 
-    lam = _start.lambertian_start(rig8, images, sw)
-    tab = _start.starting_gradients(rmap, rig8, images, sw, None, "table")
+    problem = _problem.Problem.build(rmap, rig8, images, sw)
+    lam = _start.lambertian_start(problem)
+    _, _, pt, qt = _start.starting_gradients(problem, "table")
+
+    def cost_at(pq):  # the exact reduced cost: a pass for the scale, one at that scale
+        s, _, _ = _evaluate.evaluate(problem, *pq, jnp.zeros_like(pq[0]))
+        return _evaluate.evaluate(problem, *pq, s)[1]
+
+    # The LM starts from the cheaper of the two (its forced trial): the table start's error.
+    take = cost_at((pt, qt)) <= cost_at(lam)
+    tab = (jnp.where(take, pt, lam[0]), jnp.where(take, qt, lam[1]))
     e_lam, e_tab = err(lam), err(tab)
     assert np.median(e_lam) > 5.0 and np.max(e_lam) > 20.0
     assert np.median(e_tab) < 0.5 and np.max(e_tab) < 6.0
-    c_lam, c_tab = _fused.candidate_costs(rmap, rig8, images, sw, None, [lam, tab])
+    c_lam, c_tab = cost_at(lam), cost_at(tab)
     assert np.all(np.asarray(c_tab) <= np.asarray(c_lam))
+    assert np.mean(np.asarray(take)) > 0.5  # the table start is the better one mostly
     # Table rows: the gradient of a normal within the sampled zenith range, its Lambertian
     # estimate (a point of the bin, up to the fill from neighbours), NaN if empty.
     table = np.asarray(_start.inverse_lambertian_table(rmap, rig8, jnp.float32))
@@ -452,10 +530,19 @@ def test_inverse_lambertian_table_start(rig8):
     b = np.nonzero(filled)[0]
     centre = ((b // bins + 0.5) / bins * 2 - 1) + 1j * ((b % bins + 0.5) / bins * 2 - 1)
     assert np.median(np.abs(u - centre)) < 1.0 / bins and np.max(np.abs(u - centre)) < 5.0 * 2.0 / bins
+    # The host-built table (NumPy, once per solve) is the same table: binning differs only
+    # for samples on a bin edge (float64 vs float32 estimates).
+    host = _start.host_table(rmap, rig8, jnp.float32)
+    both = filled & np.isfinite(host[:, 0].real)
+    assert np.mean(filled == np.isfinite(host[:, 0].real)) > 0.99
+    same = np.all(np.abs(host[both] - table[both]) < 1e-3, axis=1)
+    assert same.mean() > 0.95
     # Lambertian maps: the Lambertian start is exact and "auto" keeps it.
     lamb_images = jaxps.render(normals, rig8, rf.Lambertian(), imax=imax)
-    auto = _start.starting_gradients(rf.Lambertian(), rig8, lamb_images, sw, None, "auto")
-    exact = _start.lambertian_start(rig8, lamb_images, sw)
+    lamb_problem = _problem.Problem.build(rf.Lambertian(), rig8, lamb_images, sw)
+    auto = _start.starting_gradients(lamb_problem, "auto")
+    assert auto[2] is None  # no table candidate
+    exact = _start.lambertian_start(lamb_problem)
     np.testing.assert_array_equal(np.asarray(auto[0]), np.asarray(exact[0]))
     with pytest.raises(ValueError, match="init must be"):
         jaxps.solve(images, rig8, rmap, init="best")
@@ -469,18 +556,20 @@ def test_compact_indices_match_nonzero(n):
     for frac in (0.0, 0.3, 1.0):
         sel = jnp.asarray(rng.uniform(size=n) < frac)
         size = n + 7
-        got = np.asarray(jax.jit(solve_module._compact_indices, static_argnums=1)(sel, size))
+        got = np.asarray(jax.jit(_xla.compact_indices, static_argnums=1)(sel, size))
         want = np.asarray(jnp.nonzero(sel, size=size, fill_value=n)[0])
         np.testing.assert_array_equal(got, want)
         np.testing.assert_array_equal(
-            np.asarray(solve_module._prefix_count(sel)), np.cumsum(np.asarray(sel))
+            np.asarray(_xla.prefix_count(sel)), np.cumsum(np.asarray(sel))
         )
 
 
 def test_wide_vectors_only_for_jaxps_maps_in_float32():
     """512-bit compilation (XLA:CPU's vector atan crashed there) is limited to float32 and
     maps built from jaxps' own classes."""
-    safe = solve_module._vector512_safe
+    def safe(rmap, dtype):
+        return _dispatch._compiled_chunk(rmap, dtype) is not _dispatch._chunk_default
+
     assert safe(rf.tagare_eq12(), jnp.float32)
     assert safe(GENERAL_MAP, jnp.float32)
     assert safe(rf.Lambertian(), jnp.float32)

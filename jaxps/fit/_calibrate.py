@@ -30,6 +30,7 @@ import numpy as np
 from jaxtyping import ArrayLike
 
 from ..lights import validate
+from ..solver._observations import default_shadow_threshold, usable
 from ._lm import levenberg_marquardt
 from ._params import Packer, _path_name
 from ._report import FitReport, FitResult, analyse, make_params
@@ -58,15 +59,16 @@ def _flatten_inputs(images, normals, mask):
 
 
 def usable_weights(images_flat, mask_flat, shadow_threshold, lights=None, normals_flat=None):
-    r"""$w_{lp}$: inside the mask, finite, above the shadow threshold (default
-    $10^{-3}\max I$, as [`jaxps.solve`][]) and, with known normals, lit ($i^\top n > 0$)."""
-    finite = jnp.isfinite(images_flat)
-    clean = jnp.where(finite, images_flat, 0.0)
-    thr = 1e-3 * jnp.max(clean) if shadow_threshold is None else shadow_threshold
-    w = finite & (clean > thr) & mask_flat[None, :]
+    r"""$w_{lp}$: inside the mask and usable by the solver's rule
+    ([`jaxps.solver._observations`]: valid, above the shadow threshold, default
+    $10^{-3}\max I$) and, with known normals, lit ($i^\top n > 0$). Returns
+    ``(w, clean)``, the weights and the images with invalid values set to 0."""
+    thr = default_shadow_threshold(images_flat) if shadow_threshold is None else shadow_threshold
+    _, clean, ok = usable(images_flat, thr)
+    w = ok & mask_flat[None, :]
     if normals_flat is not None:
         w = w & ((lights @ normals_flat.T) > 0)
-    return w.astype(images_flat.dtype), jnp.where(finite, images_flat, 0.0)
+    return w.astype(images_flat.dtype), clean
 
 
 def _auto_gauge(packer_tree_names, prefix="rmap."):

@@ -45,6 +45,7 @@ from jaxtyping import ArrayLike
 
 from ..lights import validate
 from ..solver import Status, solve
+from ..solver._observations import default_shadow_threshold
 from ..solver._problem import full_cost, residuals
 from ._calibrate import _auto_gauge, leaf_value
 from ._lm import levenberg_marquardt
@@ -66,7 +67,7 @@ def _prepare(images, lights, imax, mask, shadow_threshold):
     flat = images.reshape(k, -1)
     finite = jnp.isfinite(flat)
     clean = jnp.where(finite, flat, 0.0)
-    thr = float(1e-3 * jnp.max(clean)) if shadow_threshold is None else float(shadow_threshold)
+    thr = float(default_shadow_threshold(flat) if shadow_threshold is None else shadow_threshold)
     m = jnp.ones(flat.shape[1], bool) if mask is None else jnp.asarray(mask, bool).reshape(-1)
     imax_flat = None
     if imax is not None:

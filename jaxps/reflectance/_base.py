@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -38,6 +39,9 @@ class AbstractReflectanceMap(eqx.Module):
 
     is_m_lobed: ClassVar[bool] = False
     not_m_lobed_reason: ClassVar[str] = ""
+    #: Declared (in the class's own body, never inherited) by classes whose code is known to
+    #: compile safely with 512-bit vectors on XLA:CPU; see `wide_vectors_safe`.
+    WIDE_VECTOR_SAFE: ClassVar[bool] = False
 
     @abc.abstractmethod
     def __call__(
@@ -56,6 +60,84 @@ class AbstractReflectanceMap(eqx.Module):
         [`jaxps.render`][] for the checked, user-facing version.
         """
         return _image(self, jnp.asarray(lights), jnp.asarray(normals))
+
+    def shading(
+        self,
+        lights: Float[Array, "B 3"],
+        normals: Float[Array, "3 N"],
+        tangents: tuple[Float[Array, "3 N"], ...] = (),
+    ) -> tuple[Float[Array, "B N"], tuple[Float[Array, "B N"], ...]]:
+        r"""Batched values $R(i_b, n_j)$ for every light ``b`` and normal ``j``, and the
+        directional derivatives $\nabla_n R(i_b, n_j) \cdot t_j$ along each tangent field.
+
+        **Arguments:** ``lights`` ``(B, 3)`` unit directions; ``normals`` ``(3, N)`` unit
+        normals, *components first* (struct of arrays: each component an ``(N,)`` row);
+        ``tangents`` a tuple of ``(3, N)`` vector fields (e.g. $\partial n/\partial p$,
+        $\partial n/\partial q$ of the gradient chart).
+
+        **Returns** ``(values, derivatives)``: ``values`` ``(B, N)``, ``derivatives`` a tuple
+        of ``(B, N)``, one per tangent. This is what the solver evaluates in its inner loop.
+
+        The default linearises ``__call__`` once by automatic differentiation (exact for any
+        map); the m-lobed family overrides it with eq. (14) in closed form.
+        """
+        from .._xla import materialize
+
+        lights = jnp.asarray(lights)
+        normals = jnp.asarray(normals)
+
+        def f(n):
+            return jax.vmap(lambda light: jax.vmap(lambda nn: self(light, nn), in_axes=1)(n))(
+                lights
+            )
+
+        if not tangents:
+            return f(normals), ()
+        # Linearise once and store the linearisation's residuals: evaluating each JVP
+        # directly made every output its own loop, each recomputing the map.
+        values, lin = jax.linearize(f, normals)
+        lin = materialize(lin)
+        return values, tuple(lin(t) for t in tangents)
+
+    def is_lambertian(self) -> bool:
+        """Whether the map is (statically) Lambertian, $R = \\rho\\, \\max(i^\\top n, 0)$, where
+        Lambertian least squares is the exact solution (the solver's start then needs no
+        correction). ``False`` unless a subclass knows better."""
+        return False
+
+    def wide_vectors_safe(self) -> bool:
+        """Whether the solver may compile this map with 512-bit vectors on XLA:CPU
+        (`jaxps._xla.CPU_COMPILER_OPTIONS`): true when the map and every module inside it (lobes,
+        directions) is of a class that declares ``WIDE_VECTOR_SAFE = True`` itself. jaxps'
+        own classes do, except those that run user functions (``CustomLobe``,
+        ``CustomDirection``, ``ZenithFunctionDirection``): XLA:CPU's out-of-line vector
+        intrinsics (seen: ``atan``, which ``arctan2``, ``arcsin`` and ``arccos`` lower to)
+        crashed with a misaligned load when called from 512-bit code."""
+        return all(vars(type(m)).get("WIDE_VECTOR_SAFE", False) for m in _module_parts(self))
+
+
+def _module_parts(obj):
+    """Every equinox Module in ``obj`` (itself included), through fields and containers."""
+    if isinstance(obj, eqx.Module):
+        yield obj
+        for f in dataclasses.fields(obj):
+            yield from _module_parts(getattr(obj, f.name, None))
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            yield from _module_parts(v)
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from _module_parts(v)
+
+
+def rows_dot(dirs: Float[Array, "B 3"], vectors: Float[Array, "3 N"]) -> Float[Array, "B N"]:
+    """``dirs[b] · vectors[:, j]`` for every ``b, j``: ``(B, N)``, written elementwise (a
+    ``(B, 3) @ (3, N)`` product lowers to a matrix-multiply call)."""
+    return (
+        dirs[:, 0:1] * vectors[0][None, :]
+        + dirs[:, 1:2] * vectors[1][None, :]
+        + dirs[:, 2:3] * vectors[2][None, :]
+    )
 
 
 # Compiled as one computation (cached per map structure, shapes and dtypes): called eagerly,

@@ -14,6 +14,8 @@ them; [`check_m_lobed`][jaxps.reflectance.check_m_lobed] says why for each.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array
@@ -33,6 +35,8 @@ class PhongMirror(AbstractReflectanceMap):
 
     The ambient term $k_a$ (default 0) is present in self-shadow too.
     """
+
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     k_d: Array = eqx.field(converter=as_float, default=0.5)
     k_s: Array = eqx.field(converter=as_float, default=0.5)
@@ -71,6 +75,8 @@ class BlinnPhong(AbstractReflectanceMap):
     ``three_lobed(PhongLobe(k_s, c), k_d, 0)``.
     """
 
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
+
     k_d: Array = eqx.field(converter=as_float, default=0.5)
     k_s: Array = eqx.field(converter=as_float, default=0.5)
     exponent: Array = eqx.field(converter=as_float, default=20.0)
@@ -105,6 +111,8 @@ class LommelSeeliger(AbstractReflectanceMap):
     view, so again do not assume $\max R = 1$.
     """
 
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
+
     albedo: Array = eqx.field(converter=as_float, default=0.5)
 
     not_m_lobed_reason = (
@@ -131,6 +139,8 @@ class HybridMap(AbstractReflectanceMap):
     $\varpi \in [0, 1]$. Default: $R_1$ Lambertian, $R_2$ Lommel–Seeliger (the photogrammetric
     hybrid the SFS paper discusses); any two maps may be mixed.
     """
+
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     weight: Array = eqx.field(converter=as_float, default=0.5)
     first: AbstractReflectanceMap = eqx.field(default_factory=Lambertian)
@@ -161,6 +171,8 @@ class KubePentland(AbstractReflectanceMap):
     normal. Linear in $(p, q)$, no self-shadow; valid for small slopes and slant not near 0
     (thesis: $\sin\sigma > 0.1$). $n_z$ is clamped at 1e-3.
     """
+
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     albedo: Array = eqx.field(converter=as_float, default=1.0)
 

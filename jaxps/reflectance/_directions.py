@@ -65,6 +65,8 @@ class LightDirection(AbstractDirection):
     Zenith $\theta_p = \theta_i$.
     """
 
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
+
     def __call__(self, light, view=None):
         return jnp.asarray(light)
 
@@ -74,6 +76,8 @@ class SpecularDirection(AbstractDirection):
 
     For $r = (0,0,1)$ its zenith is $\theta_i/2$.
     """
+
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     def __call__(self, light, view=None):
         return specular_direction(jnp.asarray(light), view)
@@ -86,6 +90,8 @@ class ScaledZenithDirection(AbstractDirection):
     $s = 1/2$ is the specular direction and $s = 1$ the light itself; intermediate values model
     lobes between the two (paper eq. 15: inner directions lie in the cone of the outer ones).
     """
+
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     scale: Array = eqx.field(converter=as_float)
 

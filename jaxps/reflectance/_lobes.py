@@ -22,14 +22,18 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 from ..geometry import dot3
+from .._xla import materialize
 from ..lights import is_concrete
+from ._base import rows_dot
 from ._directions import AbstractDirection, LightDirection, SpecularDirection
 from ._math import arccos_squared, as_float, positive_power
 
@@ -72,6 +76,39 @@ class AbstractLobe(eqx.Module):
         p = self.principal_direction(jnp.asarray(light), view)
         return self.albedo * self.profile(dot3(p, jnp.asarray(normal)))
 
+    #: Whether the profile's value and slope are stored once (`jaxps._xla.materialize`)
+    #: before their several uses; ``max(x, 0)`` is cheaper to recompute.
+    _store_profile: ClassVar[bool] = True
+
+    def shading(self, lights, normals, tangents=()):
+        r"""Batched $\rho\,\Phi(p_b^\top n_j)$ for lights ``(B, 3)`` and normals ``(3, N)``
+        and its derivatives $\rho\,\Phi'(p_b^\top n_j)\,p_b^\top t_j$ along tangent
+        fields ``(3, N)`` (no self-shadow applied): see
+        [`AbstractReflectanceMap.shading`][jaxps.reflectance.AbstractReflectanceMap.shading].
+        """
+        lights = jnp.asarray(lights)
+        normals = jnp.asarray(normals)
+        if type(self).__call__ is not AbstractLobe.__call__:  # a lobe of its own formula
+            def one(light, n):
+                return self(light, n)
+
+            def f(n):
+                return jax.vmap(lambda lt: jax.vmap(lambda nn: one(lt, nn), in_axes=1)(n))(lights)
+
+            if not tangents:
+                return f(normals), ()
+            v, lin = jax.linearize(f, normals)
+            return v, tuple(lin(t) for t in tangents)
+        dirs = jax.vmap(self.principal_direction)(lights)  # (B, 3)
+        x = rows_dot(dirs, normals)
+        if not tangents:
+            return self.albedo * self.profile(x), ()
+        phi, dphi = jax.jvp(self.profile, (x,), (jnp.ones_like(x),))
+        if self._store_profile:  # one loop for both (profile polynomials, branches)
+            (z,) = materialize([jax.lax.complex(phi, dphi)])
+            phi, dphi = jnp.real(z), jnp.imag(z)
+        return self.albedo * phi, tuple(self.albedo * dphi * rows_dot(dirs, t) for t in tangents)
+
 
 class NormalLobe(AbstractLobe):
     r"""Lambertian normal (bulk-scattering) lobe: $\rho\, i^\top n$ (paper eq. 9–10).
@@ -81,6 +118,8 @@ class NormalLobe(AbstractLobe):
 
     albedo: Array = eqx.field(converter=as_float, default=1.0)
     direction: AbstractDirection = eqx.field(default_factory=LightDirection)
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
+    _store_profile: ClassVar[bool] = False
 
     def __check_init__(self):
         _check_param(self.albedo, "albedo", "NormalLobe", low=0.0, low_open=False)
@@ -96,6 +135,7 @@ class PhongLobe(AbstractLobe):
     albedo: Array = eqx.field(converter=as_float, default=1.0)
     exponent: Array = eqx.field(converter=as_float, default=20.0)
     direction: AbstractDirection = eqx.field(default_factory=SpecularDirection)
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     def __check_init__(self):
         _check_param(self.albedo, "albedo", "PhongLobe", low=0.0, low_open=False)
@@ -117,6 +157,7 @@ class TorranceSparrowLobe(AbstractLobe):
     albedo: Array = eqx.field(converter=as_float, default=1.0)
     roughness: Array = eqx.field(converter=as_float, default=2.578)
     direction: AbstractDirection = eqx.field(default_factory=SpecularDirection)
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     def __check_init__(self):
         _check_param(self.albedo, "albedo", "TorranceSparrowLobe", low=0.0, low_open=False)
@@ -134,6 +175,7 @@ class TrowbridgeReitzLobe(AbstractLobe):
     albedo: Array = eqx.field(converter=as_float, default=1.0)
     roughness: Array = eqx.field(converter=as_float, default=0.3)
     direction: AbstractDirection = eqx.field(default_factory=SpecularDirection)
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     def __check_init__(self):
         _check_param(self.albedo, "albedo", "TrowbridgeReitzLobe", low=0.0, low_open=False)

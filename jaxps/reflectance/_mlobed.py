@@ -14,12 +14,15 @@ albedos $\rho_j > 0$ and backscatter constant $b \ge 0$ (the paper's backscatter
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..geometry import dot3
-from ._base import AbstractReflectanceMap
+from ._base import AbstractReflectanceMap, rows_dot
 from ._directions import LightDirection
 from ._lobes import (
     AbstractLobe,
@@ -69,6 +72,42 @@ class AbstractMLobedMap(AbstractReflectanceMap):
         total = self.backscatter + sum(lobe(light, normal, view) for lobe in self.lobes)
         return jnp.where(lit, total, jnp.zeros_like(total))
 
+    def is_lambertian(self) -> bool:
+        """True for one normal lobe around the light with no backscatter (concrete ``b = 0``)."""
+        lobes = self.lobes
+        if type(self).__call__ not in _EQ14_CALLS or len(lobes) != 1:
+            return False
+        lobe = lobes[0]
+        if type(lobe) is not NormalLobe or type(lobe.direction) is not LightDirection:
+            return False
+        try:
+            return float(self.backscatter) == 0.0
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            return False
+
+    def shading(self, lights, normals, tangents=()):
+        r"""Eq. (14) batched, in closed form: with $x_{bj} = p_{bj}^\top n$,
+        $R_b = \sum_j \rho_j\Phi_j(x_{bj}) + b$ and
+        $\nabla_n R_b \cdot t = \sum_j \rho_j\Phi_j'(x_{bj})\, p_{bj}^\top t$ where lit
+        ($i_b^\top n > 0$), else 0; each lobe by
+        [`AbstractLobe.shading`][jaxps.reflectance.AbstractLobe.shading] (one scalar JVP of
+        its profile). Shapes as in
+        [`AbstractReflectanceMap.shading`][jaxps.reflectance.AbstractReflectanceMap.shading].
+        A subclass with a ``__call__`` of its own is differentiated as a black box."""
+        if type(self).__call__ not in _EQ14_CALLS:
+            return super().shading(lights, normals, tangents)
+        lights = jnp.asarray(lights)
+        normals = jnp.asarray(normals)
+        lit = rows_dot(lights, normals) > 0
+        total = self.backscatter
+        derivs = [0.0] * len(tangents)
+        for lobe in self.lobes:
+            v, ds = lobe.shading(lights, normals, tangents)
+            total = total + v
+            derivs = [d + di for d, di in zip(derivs, ds)]
+        values = jnp.where(lit, total, 0.0)
+        return values, tuple(jnp.where(lit, d, 0.0) for d in derivs)
+
 
 class MLobedMap(AbstractMLobedMap):
     r"""A general m-lobed map (eq. 14): a tuple of lobes plus the backscatter constant $b$.
@@ -81,6 +120,8 @@ class MLobedMap(AbstractMLobedMap):
 
     ```
     """
+
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
 
     lobe_terms: tuple[AbstractLobe, ...]
     b: Array = eqx.field(converter=as_float, default=0.0)
@@ -113,6 +154,8 @@ class Lambertian(AbstractMLobedMap):
     r"""Lambertian map $R = \rho\, i^\top n$ for $i^\top n > 0$, else 0: the one-lobe member
     (m = 2, $p = i$, $\Phi = $ identity, $b = 0$)."""
 
+    WIDE_VECTOR_SAFE: ClassVar[bool] = True
+
     albedo: Array = eqx.field(converter=as_float, default=1.0)
 
     def __check_init__(self):
@@ -125,6 +168,9 @@ class Lambertian(AbstractMLobedMap):
     @property
     def backscatter(self):
         return jnp.zeros_like(self.albedo)
+
+    def is_lambertian(self) -> bool:
+        return True
 
     def __call__(self, light, normal, view=None):
         c = dot3(jnp.asarray(light), jnp.asarray(normal))
@@ -171,3 +217,7 @@ def trowbridge_reitz_three_lobed(
 ) -> MLobedMap:
     """Eq. (11) with a Trowbridge–Reitz forescatter lobe (default parameters)."""
     return three_lobed(TrowbridgeReitzLobe(rho_fsc, c), rho_norm, rho_bsc)
+
+
+#: The ``__call__`` methods that are eq. (14) itself (for `AbstractMLobedMap.shading`).
+_EQ14_CALLS = (AbstractMLobedMap.__call__, Lambertian.__call__)

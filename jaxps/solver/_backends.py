@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import warnings
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -92,3 +93,39 @@ def jaxopt_solve(rmap, lights, images, sw, imax, g0, s0, *, max_steps, tol):
         if imax is None:
             return jax.vmap(lambda im, w, g, s: one(im, w, None, g, s))(images, sw, g0, s0)
         return jax.vmap(one)(images, sw, imax, g0, s0)
+
+
+def library_pass(problem, p0, q0, opts, max_steps):
+    """One vmapped library solve (``opts.backend`` ``"optimistix"`` or ``"jaxopt"``) of the
+    batched `Problem` from ``p0, q0 (N,)``: an `LMState` (``lam`` 0), its cost evaluated by
+    the batched solver's own [`evaluate`][jaxps.solver._evaluate.evaluate]."""
+    from ._evaluate import evaluate
+    from ._lm import LMState
+    from ._problem import model
+
+    n = problem.n_pixels
+    lights = problem.real_lights
+    images = problem.rows().T  # rows are pixels
+    sw = problem.rows(problem.sw).T
+    imax = problem.imax
+    g0 = jnp.stack([p0, q0], axis=1)
+    s0 = jnp.ones(n, images.dtype)
+    if imax is None:  # the variable-projection start for I_max
+        r0 = jax.vmap(lambda g: model(problem.rmap, lights, g))(g0) * sw
+        rr = jnp.sum(r0 * r0, axis=1)
+        s0 = jnp.where(rr > 0, jnp.sum(r0 * images * sw, axis=1) / jnp.where(rr > 0, rr, 1.0), 1.0)
+        s0 = jnp.maximum(s0, 1e-6)
+    if opts.backend == "optimistix":
+        g, s, conv, steps = optimistix_solve(
+            problem.rmap, lights, images, sw, imax, g0, s0,
+            max_steps=max_steps, rtol=opts.library_rtol, atol=opts.library_atol,
+        )
+    else:
+        g, s, conv, steps = jaxopt_solve(
+            problem.rmap, lights, images, sw, imax, g0, s0, max_steps=max_steps,
+            tol=opts.library_tol,
+        )
+    p, q = g[:, 0], g[:, 1]
+    s, cost, sums = evaluate(problem, p, q, s)  # the cost and sums at the solution: one pass
+    st = LMState.start(problem, p, q, s, cost, sums)
+    return eqx.tree_at(lambda x: (x.done, x.iters), st, (conv, steps.astype(jnp.int32)))

@@ -30,14 +30,20 @@ on average (max 11 → 4); the start costs ~2 ms (table ~0.4, two cost evaluatio
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._fused import candidate_costs, materialize, model_rows
+from .._xla import materialize, paired_sums, rowsum
+from ._evaluate import model_rows
 from ._lambertian import adjugate3_sym_entries
+from ._problem import Problem, normal_from_gradient
 
-__all__ = ["lambertian_start", "inverse_lambertian_table", "table_lookup", "starting_gradients"]
+__all__ = [
+    "lambertian_start", "inverse_lambertian_table", "host_table", "table_lookup",
+    "starting_gradients", "uses_table",
+]
 
 #: Samples per axis of the normal grid the table is built from (about 0.78 × this² normals
 #: inside zenith 80°).
@@ -55,20 +61,28 @@ TABLE_MAX_CORRECTION = 0.3
 INIT_MODES = ("auto", "lambertian", "table")
 
 
-def lambertian_start(lights, images, sw):
+def lambertian_start(problem: Problem):
     """Starting gradients ``(p0, q0)``, each ``(N,)``, from weighted Lambertian least
-    squares; ``lights (K, 3)``, ``images, sw (K, N)`` (``sw`` the square-root weights)."""
-    w = sw * sw
-    wi = w * images
-    k = lights.shape[0]
-    # Weighted normal equations m = Σ_l w_l l_l l_lᵀ, b = Σ_l w_l I_l l_l, unrolled over the
-    # lights, solved by the adjugate: everything elementwise over the pixels (the einsums
-    # and stacked 3×3 systems ran as single-threaded contractions and strided copies).
-    def msum(i, j):
-        return sum(w[l] * lights[l, i] * lights[l, j] for l in range(k))
+    squares on the problem's usable observations (weights ``sw²``)."""
+    # Weighted normal equations m = Σ_l w_l l_l l_lᵀ, b = Σ_l w_l I_l l_l, folded over the
+    # light blocks, solved by the adjugate: everything elementwise over the pixels (the
+    # einsums and stacked 3×3 systems ran as single-threaded contractions and strided
+    # copies).
+    def block(acc, args, lights, images, sw, wi):
+        w = sw * sw
+        wI = sw * wi
+        col = [lights[:, i : i + 1] for i in range(3)]
+        sums = paired_sums([
+            ((w, col[0] * col[0]), (w, col[0] * col[1])),
+            ((w, col[0] * col[2]), (w, col[1] * col[1])),
+            ((w, col[1] * col[2]), (w, col[2] * col[2])),
+            ((wI, col[0]), (wI, col[1])),
+        ])
+        flat = [v for pair in sums for v in pair] + [materialize(rowsum(wI * col[2]))]
+        return tuple(a + v for a, v in zip(acc, flat))
 
-    m00, m01, m02, m11, m12, m22 = msum(0, 0), msum(0, 1), msum(0, 2), msum(1, 1), msum(1, 2), msum(2, 2)
-    b0, b1, b2 = (sum(wi[l] * lights[l, i] for l in range(k)) for i in range(3))
+    zero = jnp.zeros(problem.n_pixels, problem.dtype)
+    m00, m01, m02, m11, m12, m22, b0, b1, b2 = problem.fold(block, (), (zero,) * 9)
     (c00, c01, c02, c11, c12, c22), det = adjugate3_sym_entries(m00, m01, m02, m11, m12, m22)
     scale = (m00 + m11 + m22) / 3.0
     good = jnp.abs(det) > 1e-6 * scale**3  # as solve3x3_sym
@@ -86,19 +100,30 @@ def lambertian_start(lights, images, sw):
 
 def _unit_xy(p, q):
     """``(n_x, n_y)`` of the normals of gradients ``p, q``."""
-    inv = jax.lax.rsqrt(1.0 + p * p + q * q)
-    return -p * inv, -q * inv
+    return normal_from_gradient(p, q)[:2]
 
 
-def _bin_of(nx, ny, bins):
+def _bin_of(nx, ny, bins, xp=jnp):
     """Flat table bin ``(N,)`` int32 of normals with components ``nx, ny``, and their
     offset from the bin centre in bin widths."""
     fx = (nx + 1.0) * (0.5 * bins)
     fy = (ny + 1.0) * (0.5 * bins)
-    bx = jnp.clip(jnp.floor(fx), 0, bins - 1)
-    by = jnp.clip(jnp.floor(fy), 0, bins - 1)
-    off = jnp.sqrt((fx - bx - 0.5) ** 2 + (fy - by - 0.5) ** 2)
-    return (bx * bins + by).astype(jnp.int32), off
+    bx = xp.clip(xp.floor(fx), 0, bins - 1)
+    by = xp.clip(xp.floor(fy), 0, bins - 1)
+    off = xp.sqrt((fx - bx - 0.5) ** 2 + (fy - by - 0.5) ** 2)
+    return (bx * bins + by).astype(np.int32), off
+
+
+def table_samples(samples=None):
+    """The gradients ``(p, q)`` (NumPy float64 ``(M,)``) of the normals the table is built
+    from: a ``samples``² grid over $(n_x, n_y)$ within zenith ``TABLE_MAX_ZENITH_DEG``."""
+    samples = TABLE_SAMPLES if samples is None else int(samples)
+    u = (np.arange(samples) + 0.5) / samples * 2.0 - 1.0
+    x, y = (v.ravel() for v in np.meshgrid(u, u, indexing="ij"))
+    r2 = x * x + y * y
+    keep = r2 <= np.sin(np.deg2rad(TABLE_MAX_ZENITH_DEG)) ** 2
+    x, y, z = x[keep], y[keep], np.sqrt(1.0 - r2[keep])
+    return -x / z, -y / z
 
 
 def inverse_lambertian_table(rmap, lights, dtype, samples=None, bins=None, fill=None):
@@ -108,74 +133,142 @@ def inverse_lambertian_table(rmap, lights, dtype, samples=None, bins=None, fill=
     rows $(A_{00} + iA_{01},\ A_{10} + iA_{11})$ of $A \approx \partial g/\partial u$ there
     (central differences between the neighbouring entries; 0 at edges and folds); NaN rows
     where the bin is empty. ``lights (K, 3)``; pure JAX (traceable in the map's parameters
-    and the lights)."""
-    samples = TABLE_SAMPLES if samples is None else int(samples)
+    and the lights). [`host_table`][] builds the same table for concrete inputs."""
+    ps, qs = (jnp.asarray(v, dtype) for v in table_samples(samples))
+    r = model_rows(rmap, lights, ps, qs)  # (K, M), vectorised over the lights
+    lit = (r > 0).astype(dtype)
+    ux, uy = _unit_xy(*lambertian_start(Problem.build(rmap, lights, r, lit)))  # estimates u
+    usable = jnp.sum(lit, axis=0) >= 3
+    return _table_from_estimates(ps, qs, ux, uy, usable, bins, fill, jnp)
+
+
+def host_table(rmap, lights, dtype):
+    """`inverse_lambertian_table` for a concrete map and lights, built outside the compiled
+    solver: the map is rendered at the samples by a small compiled function, the rest
+    (Lambertian estimates, binning, filling, differences) runs in NumPy (in the solver's
+    chunk it took ~1 s of compile time and, at K = 96, 13 ms per chunk). The last few
+    tables are kept (keyed by the map's structure and values and the lights), so repeated
+    solves with one map and rig build it once. Returns a NumPy complex array."""
+    leaves, treedef = jax.tree_util.tree_flatten(rmap)
+    key = (treedef, tuple(_leaf_key(v) for v in leaves), _leaf_key(lights),
+           jnp.dtype(dtype).name)
+    if key not in _HOST_TABLES:
+        if len(_HOST_TABLES) >= 8:
+            _HOST_TABLES.pop(next(iter(_HOST_TABLES)))
+        _HOST_TABLES[key] = _build_host_table(rmap, lights, dtype)
+    return _HOST_TABLES[key]
+
+
+_HOST_TABLES: dict = {}
+
+
+def _leaf_key(v):
+    if hasattr(v, "shape") and hasattr(v, "dtype"):
+        a = np.asarray(v)
+        return a.dtype.str, a.shape, a.tobytes()
+    return type(v).__name__, repr(v)
+
+
+def _build_host_table(rmap, lights, dtype, samples=None, bins=None, fill=None):
+    ps, qs = table_samples(samples)
+    lights = np.asarray(lights, np.float64)
+    r = np.asarray(_model_rows(rmap, jnp.asarray(lights, dtype), jnp.asarray(ps, dtype),
+                               jnp.asarray(qs, dtype)), np.float64)
+    lit = r > 0
+    # The weighted Lambertian least squares of `lambertian_start` (weights: lit), in NumPy.
+    w = lit.astype(np.float64)
+    m = np.einsum("km,ki,kj->mij", w, lights, lights)
+    b = np.einsum("km,ki->mi", w * r, lights)
+    det = np.linalg.det(m)
+    scale = np.trace(m, axis1=1, axis2=2) / 3.0
+    good = np.abs(det) > 1e-6 * scale**3
+    x = np.zeros((ps.size, 3))
+    x[:, 2] = 1.0
+    x[good] = np.linalg.solve(m[good], b[good][:, :, None])[:, :, 0]
+    nz = np.maximum(x[:, 2], 0.18 * np.hypot(x[:, 0], x[:, 1]) + 1e-30)
+    # u = (n_x, n_y) of the estimate's gradient (-x0/nz, -x1/nz), as normal_from_gradient
+    inv = 1.0 / np.sqrt(1.0 + (x[:, 0] / nz) ** 2 + (x[:, 1] / nz) ** 2)
+    ux, uy = x[:, 0] / nz * inv, x[:, 1] / nz * inv
+    usable = lit.sum(axis=0) >= 3
+    table = _table_from_estimates(ps, qs, ux, uy, usable, bins, fill, np)
+    return table.astype(np.complex128 if dtype == jnp.float64 else np.complex64)
+
+
+@eqx.filter_jit
+def _model_rows(rmap, lights, ps, qs):
+    return model_rows(rmap, lights, ps, qs)
+
+
+def _table_from_estimates(ps, qs, ux, uy, usable, bins, fill, xp):
+    """The table (see `inverse_lambertian_table`) from the samples' gradients ``ps, qs``,
+    their Lambertian estimates ``ux, uy`` and whether they are usable (≥ 3 lit lights), in
+    the array namespace ``xp`` (``jax.numpy`` or ``numpy``)."""
     bins = TABLE_BINS if bins is None else int(bins)
     fill = TABLE_FILL if fill is None else int(fill)
-    u = (np.arange(samples) + 0.5) / samples * 2.0 - 1.0
-    x, y = (v.ravel() for v in np.meshgrid(u, u, indexing="ij"))
-    r2 = x * x + y * y
-    keep = r2 <= np.sin(np.deg2rad(TABLE_MAX_ZENITH_DEG)) ** 2
-    x, y, z = x[keep], y[keep], np.sqrt(1.0 - r2[keep])
-    m = x.size
-    ps, qs = jnp.asarray(-x / z, dtype), jnp.asarray(-y / z, dtype)
-    r = model_rows(rmap, lights, ps, qs)  # (K, M)
-    lit = (r > 0).astype(dtype)
-    ul = _unit_xy(*lambertian_start(lights, r, lit))  # the samples' estimates u
-    b, off = _bin_of(*ul, bins)
+    on_host = xp is np
+    keep = (lambda t: t) if on_host else materialize
+    m = ps.shape[0]
+    b, off = _bin_of(ux, uy, bins, xp)
     # Per bin, the sample nearest the centre: a scatter-min of (quantised offset, index).
     big = np.iinfo(np.int32).max
-    key = jnp.minimum(off * 1000.0, 2000.0).astype(jnp.int32) * m + jnp.arange(m, dtype=jnp.int32)
-    usable = sum(lit[l] for l in range(lit.shape[0])) >= 3
-    key = jnp.where(usable, key, big)
-    best = jnp.full((bins * bins,), big, jnp.int32).at[b].min(key)
-    idx = jnp.where(best < big, best % m, -1).reshape(bins, bins)
-    for _ in range(fill):  # empty bins take a neighbour's entry
-        pad = jnp.pad(idx, 1, constant_values=-1)
+    key = xp.minimum(off * 1000.0, 2000.0).astype(np.int32) * m + xp.arange(m, dtype=np.int32)
+    key = xp.where(usable, key, big)
+    best = xp.full((bins * bins,), big, np.int32)
+    if on_host:
+        np.minimum.at(best, b, key)
+    else:
+        best = best.at[b].min(key)
+    idx = xp.where(best < big, best % m, -1).reshape(bins, bins)
+
+    # Empty bins take a neighbour's entry: ``fill`` passes over the 8 neighbours (of the
+    # pass's starting table); in JAX one loop (traced once: the unrolled passes took
+    # ~0.45 s of compile time).
+    def fill_pass(_, idx):
+        pad = xp.pad(idx, 1, constant_values=-1)
         for dx, dy in ((0, -1), (0, 1), (-1, 0), (1, 0), (-1, -1), (1, 1), (-1, 1), (1, -1)):
-            idx = jnp.where(idx < 0, pad[1 + dx : 1 + dx + bins, 1 + dy : 1 + dy + bins], idx)
+            idx = xp.where(idx < 0, pad[1 + dx : 1 + dx + bins, 1 + dy : 1 + dy + bins], idx)
+        return idx
+
+    if on_host:
+        for i in range(fill):
+            idx = fill_pass(i, idx)
+    else:
+        idx = jax.lax.fori_loop(0, fill, fill_pass, idx)
     idx = idx.reshape(-1)
     filled = (idx >= 0).reshape(bins, bins)
-    safe = jnp.maximum(idx, 0)
+    safe = xp.maximum(idx, 0)
     # Entries: the sample's gradient g and its estimate u (materialised: XLA would fuse the
-    # fill passes into every consumer).
-    gp, gq, ux, uy = (
-        v.reshape(bins, bins)
-        for v in materialize((ps[safe], qs[safe], ul[0][safe], ul[1][safe]))
-    )
+    # fill passes into every consumer), stacked (4, bins, bins).
+    ent = keep(xp.stack([ps[safe], qs[safe], ux[safe], uy[safe]]).reshape(4, bins, bins))
     # ∂g/∂u by central differences between the neighbouring entries along both table axes
     # (Δg = A Δu for the two difference pairs), where both neighbours exist and the
     # differences are not degenerate (a fold or an edge): the first-order correction of
     # the lookup (table_lookup).
-    def diff(v, axis):
-        lo = jnp.roll(v, 1, axis)
-        hi = jnp.roll(v, -1, axis)
-        return hi - lo
-
     both = filled
     for axis in (0, 1):
         for shift in (1, -1):
-            both = both & jnp.roll(filled, shift, axis)
+            both = both & xp.roll(filled, shift, axis)
     edge = np.zeros((bins, bins), bool)
     edge[[0, -1], :] = True
     edge[:, [0, -1]] = True
     both = both & ~edge
-    dux, duy, dgp, dgq = (diff(v, 0) for v in (ux, uy, gp, gq))  # along n_x
-    eux, euy, egp, egq = (diff(v, 1) for v in (ux, uy, gp, gq))  # along n_y
+    d0 = xp.roll(ent, -1, 1) - xp.roll(ent, 1, 1)  # along n_x: (Δg_p, Δg_q, Δu_x, Δu_y)
+    d1 = xp.roll(ent, -1, 2) - xp.roll(ent, 1, 2)  # along n_y
+    dgp, dgq, dux, duy = d0[0], d0[1], d0[2], d0[3]
+    egp, egq, eux, euy = d1[0], d1[1], d1[2], d1[3]
     det = dux * euy - eux * duy
-    regular = both & (jnp.abs(det) > 1e-3 * (dux * dux + duy * duy + eux * eux + euy * euy) + 1e-30)
-    inv_det = jnp.where(regular, 1.0 / jnp.where(regular, det, 1.0), 0.0)
+    regular = both & (xp.abs(det) > 1e-3 * (dux * dux + duy * duy + eux * eux + euy * euy) + 1e-30)
+    inv_det = xp.where(regular, 1.0 / xp.where(regular, det, 1.0), 0.0)
     # A = [Δg_x Δg_y] [Δu_x Δu_y]⁻¹.
     a00 = (dgp * euy - egp * duy) * inv_det
     a01 = (egp * dux - dgp * eux) * inv_det
     a10 = (dgq * euy - egq * duy) * inv_det
     a11 = (egq * dux - dgq * eux) * inv_det
-    rows = jnp.stack(
-        [jax.lax.complex(gp, gq), jax.lax.complex(ux, uy), jax.lax.complex(a00, a01), jax.lax.complex(a10, a11)],
-        axis=-1,
+    rows = xp.stack(
+        [ent[0] + 1j * ent[1], ent[2] + 1j * ent[3], a00 + 1j * a01, a10 + 1j * a11], axis=-1
     ).reshape(bins * bins, 4)
     # Stored once: XLA:CPU would otherwise fuse (recompute) the table into every lookup.
-    return materialize(jnp.where(filled.reshape(-1, 1), rows, jnp.nan))
+    return keep(xp.where(filled.reshape(-1, 1), rows, xp.nan))
 
 
 def table_lookup(table, p0, q0):
@@ -199,41 +292,24 @@ def table_lookup(table, p0, q0):
     return jnp.where(ok, tp, p0), jnp.where(ok, tq, q0)
 
 
-def _is_lambertian(rmap) -> bool:
-    """Whether the map is (statically) Lambertian, where the Lambertian start is exact."""
-    from ..reflectance._directions import LightDirection
-    from ..reflectance._lobes import NormalLobe
-    from ..reflectance._mlobed import Lambertian, MLobedMap
-
-    if type(rmap) is Lambertian:
-        return True
-    if type(rmap) is MLobedMap and all(
-        type(lb) is NormalLobe and type(lb.direction) is LightDirection for lb in rmap.lobes
-    ):
-        try:
-            return float(rmap.backscatter) == 0.0
-        except (TypeError, jax.errors.ConcretizationTypeError):
-            return False
-    return False
-
-
-def starting_gradients(rmap, lights, images, sw, imax, init="auto", with_cost=False):
-    """Starting gradients ``(p0, q0)``, each ``(N,)``: the Lambertian start, or (``init``
-    ``"table"``, or ``"auto"`` for non-Lambertian maps) the better by reduced cost of the
-    Lambertian and the inverse-Lambertian-table start. ``images, sw (K, N)``, ``imax (N,)``
-    or None. With ``with_cost``: ``(p0, q0, s0, cost0)``, the last two the projected
-    I_max and the cost at the start where they were evaluated (the table start), else
-    None."""
+def starting_gradients(problem: Problem, init="auto", table=None):
+    """The candidate starts ``(p0, q0, pt, qt)``, each ``(N,)``: the Lambertian start and,
+    when ``init`` uses the table (`uses_table`), the inverse-Lambertian-table start (else
+    ``None, None``). The LM loop starts each pixel from the better of the two by reduced
+    cost (a forced trial of [`levenberg_marquardt`][jaxps.solver._lm.levenberg_marquardt]).
+    ``table``: the map's table when already built (`host_table`), else built here."""
     if init not in INIT_MODES:
         raise ValueError(f"init must be one of {INIT_MODES}, got {init!r}")
-    p0, q0 = lambertian_start(lights, images, sw)
-    if init == "lambertian" or (init == "auto" and _is_lambertian(rmap)):
-        return (p0, q0, None, None) if with_cost else (p0, q0)
-    table = inverse_lambertian_table(rmap, lights, images.dtype)
+    p0, q0 = lambertian_start(problem)
+    rmap = problem.rmap
+    if not uses_table(rmap, init):
+        return p0, q0, None, None
+    if table is None:
+        table = inverse_lambertian_table(rmap, problem.real_lights, problem.dtype)
     pt, qt = table_lookup(table, p0, q0)
-    (s0, c0), (st, ct) = candidate_costs(rmap, lights, images, sw, imax, [(p0, q0), (pt, qt)], with_scale=True)
-    take = jnp.isfinite(ct) & ~(ct >= c0)
-    p, q = jnp.where(take, pt, p0), jnp.where(take, qt, q0)
-    if not with_cost:
-        return p, q
-    return p, q, jnp.where(take, st, s0), jnp.where(take, ct, c0)
+    return p0, q0, pt, qt
+
+
+def uses_table(rmap, init: str) -> bool:
+    """Whether ``init`` uses the inverse-Lambertian table for ``rmap``."""
+    return init == "table" or (init == "auto" and not rmap.is_lambertian())

@@ -1,0 +1,131 @@
+r"""Workarounds for XLA:CPU, each with what it works around and what it was measured to gain.
+
+Everything here computes exactly what the plain JAX expression would; only the way XLA:CPU
+lowers it changes. All measurements: the 2-core AVX-512 CPU of this project, float32,
+eq. (12), K = 8 lights, 65 536 px (PERFORMANCE-NOTES.md).
+
+| workaround | what XLA:CPU does without it | gain |
+|---|---|---|
+| [`materialize`][] | a fusion with several outputs is emitted as one loop *per output*, each recomputing every cheap producer (no multi-output loop fusion; ``optimization_barrier`` does not stop the duplication) | one LM iteration 8.0 → 2.0 ms (with the next row) |
+| [`paired_sums`][] | every output array re-reads all per-light inputs | two sums per loop: half the loops and the memory traffic |
+| [`prefix_count`][] / [`compact_indices`][] | ``cumsum`` runs at ~5 ns/element, so ``jnp.nonzero`` (two cumsums) cost 0.87 ms per compaction | 0.16 ms (block prefix sums by 32×32 triangular products) |
+| [`subsampled_nanmedian`][] | sorting 1024 values takes ~0.15 ms | a median over ≤ ~256 pixels |
+| [`CPU_COMPILER_OPTIONS`][] | prefers 256-bit vectors | 512-bit vectors: 10–20 % per LM iteration |
+
+Upstream: XLA:CPU fuses sibling outputs into one loop only behind the opt-in
+``--xla_backend_extra_options=xla_cpu_use_multi_output_fusion`` (still crashing on some
+modules: openxla/xla#47367, fix in openxla/xla#48091), so jaxps does not rely on it; the
+single-threaded, unfused reductions are openxla/xla#16792. The misaligned-load crash that
+limits the 512-bit option to jaxps' own maps was seen here in XLA's out-of-line vector
+``atan`` (no upstream report found); hence
+[`AbstractReflectanceMap.wide_vectors_safe`][jaxps.reflectance.AbstractReflectanceMap.wide_vectors_safe].
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = [
+    "CPU_COMPILER_OPTIONS",
+    "materialize",
+    "paired_sums",
+    "prefix_count",
+    "compact_indices",
+    "subsampled_nanmedian",
+    "rowsum",
+]
+
+#: XLA options for the solver's compiled calls on CPU: 512-bit vectors (plain XLA prefers
+#: 256-bit). Used only for float32 solves of maps whose every part is one of jaxps' own
+#: classes (`AbstractReflectanceMap.wide_vectors_safe`); clear this dict to compile every
+#: solve with XLA's defaults.
+CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
+
+def materialize(tree):
+    """Force XLA:CPU to compute the floating (real or complex) array leaves of ``tree`` once
+    and store them (other leaves pass through).
+
+    A conditional boundary stops XLA from fusing (and so recomputing) the producer into
+    every consumer. Both branches return the same values (``-(-v)`` keeps the simplifier
+    from merging them), so the data-dependent predicate does not affect the result. Under
+    ``vmap`` the conditional becomes a select: call it outside ``vmap``.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    sel = [
+        i
+        for i, v in enumerate(leaves)
+        if jnp.ndim(v) >= 1 and jnp.issubdtype(jnp.result_type(v), jnp.inexact)
+    ]
+    if not sel:
+        return tree
+    vals = [leaves[i] for i in sel]
+    pred = jnp.real(vals[0].reshape(-1)[0]) > -jnp.inf
+    vals = jax.lax.cond(pred, lambda t: t, lambda t: [-(-v) for v in t], vals)
+    for i, v in zip(sel, vals):
+        leaves[i] = v
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def rowsum(rows):
+    """``Σ_b rows[b]`` over the leading axis of a ``(B, N)`` array (or a list of ``(N,)``),
+    written as ``B − 1`` elementwise additions: one loop over the pixels, where XLA:CPU runs
+    an axis reduction of such an array single-threaded. ``B`` is a small fixed block size
+    (the solver's light block), so the traced size does not depend on the number of
+    lights."""
+    n = len(rows) if isinstance(rows, (list, tuple)) else rows.shape[0]
+    out = rows[0]
+    for b in range(1, n):
+        out = out + rows[b]
+    return out
+
+
+def paired_sums(pairs):
+    """``[(Σ_b x y, Σ_b u v), ...]`` for ``pairs = [((x, y), (u, v)), ...]`` of ``(B, N)``
+    arrays, summed over the leading (light) axis; each pair is computed in one loop over the
+    pixels as the real and imaginary part of one complex array (see the module table)."""
+    packed = materialize(
+        [jax.lax.complex(rowsum(x * y), rowsum(u * v)) for (x, y), (u, v) in pairs]
+    )
+    return [(jnp.real(z), jnp.imag(z)) for z in packed]
+
+
+def prefix_count(sel):
+    """Inclusive prefix count of the bool vector ``sel (N,)``, int32 ``(N,)``: blocks of 32
+    by small triangular matrix products (exact: float32 counts below 2²⁴); plain ``cumsum``
+    from 2²⁴ elements on."""
+    n = sel.shape[0]
+    if n >= 2**24:  # float32 counts would round
+        return jnp.cumsum(sel.astype(jnp.int32))
+    block = 32
+
+    def csum(x):
+        m = x.shape[0]
+        if m <= block:
+            return x @ jnp.triu(jnp.ones((m, m), x.dtype))
+        pad = (-m) % block
+        xb = jnp.pad(x, (0, pad)).reshape(-1, block)
+        within = xb @ jnp.triu(jnp.ones((block, block), x.dtype))
+        tot = within[:, -1]
+        return (within + (csum(tot) - tot)[:, None]).reshape(-1)[:m]
+
+    return csum(sel.astype(jnp.float32)).astype(jnp.int32)
+
+
+def compact_indices(sel, size):
+    """The indices where ``sel (N,)`` is true, in order, padded with ``N`` to ``size``
+    entries: ``jnp.nonzero(sel, size=size, fill_value=N)[0]`` from one fast prefix count and
+    one scatter."""
+    n = sel.shape[0]
+    target = jnp.where(sel, prefix_count(sel) - 1, size)
+    return jnp.full((size,), n, jnp.int32).at[target].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop", unique_indices=True
+    )
+
+
+def subsampled_nanmedian(values, where, target: int = 256):
+    """Median of ``values (N,)`` over the entries where ``where``, estimated on every
+    ``N // target``-th entry (NaN if none is selected)."""
+    stride = max(1, values.shape[0] // target)
+    return jnp.nanmedian(jnp.where(where[::stride], values[::stride], jnp.nan))

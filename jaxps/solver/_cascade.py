@@ -1,0 +1,164 @@
+r"""The passes of the solve, in compacted blocks, with one compiled LM loop.
+
+A vmapped ``while_loop`` runs every pixel until the slowest one converges. Here the pixels
+are solved in blocks of ``S`` (an eighth of the chunk, `block_size`), in phases:
+
+0. every active pixel, from its start, until at most an eighth of its block is still
+   iterating (``n_iter`` iterations at most);
+1. the pixels still iterating, *compacted* into full blocks, until they converge (within
+   ``n_iter + refine_steps`` iterations per pixel in all);
+2. the safeguard's second starts of the selected pixels
+   ([`jaxps.solver._multistart`]), stopping like phase 0 when every pixel is selected, else
+   running to convergence;
+3. the second starts still iterating, as phase 1.
+
+The work is then about proportional to the pixels still iterating, while the blocks stay
+large enough to amortise the fixed cost of an iteration. All phases run through the *same*
+traced LM loop (a ``fori_loop`` over the phases around the loop over blocks): compile time
+does not grow with the number of passes. Compaction uses
+[`compact_indices`][jaxps._xla.compact_indices].
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._xla import compact_indices
+from ._backends import library_pass
+from ._lm import LMState, levenberg_marquardt
+from ._options import SolverOptions
+from ._problem import Problem
+
+
+def block_size(npx: int) -> int:
+    """Pixels per block of the passes: an eighth of the chunk, a multiple of 8, at least 64
+    (the whole chunk when it has fewer than 64 pixels)."""
+    return max(64, -(-(npx // 8) // 8) * 8) if npx > 64 else npx
+
+
+def run_pass(problem: Problem, state: LMState, opts: SolverOptions, n_iter, stop_at=None,
+             trials=None, n_trials=0):
+    """One solver pass from ``state`` (its point, scale, cost and sums, or a fresh start;
+    the damping restarts), with optional forced trials (candidate starts, see
+    `levenberg_marquardt`): the fused LM, or a vmapped library solver (which ignores
+    ``n_iter``, ``stop_at`` and the trials, and starts from the state's point)."""
+    if not opts.fused:
+        return library_pass(problem, state.p, state.q, opts, opts.library_max_steps)
+    start = LMState.start(problem, state.p, state.q, state.s, state.cost, state.sums)
+    return levenberg_marquardt(
+        problem, start, n_iter=n_iter, max_rotation=opts.max_rotation, xtol=opts.xtol,
+        stol=opts.xtol_std, stop_at=stop_at, trials=trials, n_trials=n_trials,
+    )
+
+
+def for_blocks(sel, size: int, carry, fn):
+    """Run ``carry = fn(carry, idx, valid, gi)`` on the pixels where ``sel (N,)``, compacted
+    into blocks of ``size`` (as many blocks as needed: the work is proportional to the
+    number of selected pixels and no pixel is left out). ``idx`` are the block's indices
+    (padded with ``N``), ``valid`` marks the real ones, ``gi`` is ``idx`` clipped for
+    gathers."""
+    npx = sel.shape[0]
+    idx_all = compact_indices(sel, npx + size)
+    n_blocks = (jnp.sum(sel) + size - 1) // size
+
+    def body(bk, c):
+        idx = jax.lax.dynamic_slice(idx_all, (bk * size,), (size,))
+        valid = idx < npx
+        return fn(c, idx, valid, jnp.minimum(idx, npx - 1))
+
+    return jax.lax.fori_loop(0, n_blocks, body, carry)
+
+
+def empty_state(like: LMState) -> LMState:
+    """A state of the same shape with no solution (infinite cost)."""
+    return LMState.empty(like.p.shape[0], like.p.dtype)
+
+
+def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, n_iter,
+                 refine_steps, start_trials=None, second=None, whole: bool = False):
+    """Phases 0–3 of the module docs: ``(main, alt, sel2)``.
+
+    ``start``: the (fresh) starting state of every pixel; ``start_trials``: ``None`` or
+    ``(tp, tq)``, ``(M, N)`` other candidate starts (the LM starts from the cheapest);
+    ``second``: ``None`` (no safeguard) or ``second(main) -> sel2``, the pixels that get a
+    second start (from the best of `jaxps.solver._multistart.alternative_trials`);
+    ``whole``: whether all active pixels get one (then phase 2 stops early and phase 3
+    runs)."""
+    from ._multistart import N_TRIALS, alternative_trials
+
+    npx = problem.n_pixels
+    size = block_size(npx)
+    refine = opts.fused and opts.refine
+    early = size // 8 if refine else 0
+    budget = n_iter + refine_steps
+    none = jnp.zeros(npx, bool)
+    m0 = 0 if start_trials is None else start_trials[0].shape[0]
+    n_rows = max(m0, N_TRIALS if second is not None else 0)
+
+    def trials_of(phase, gi, src):
+        """The block's candidate starts: the start's (phase 0) or the second start's
+        (phase 2, which also replaces the state by a fresh one at the first candidate)."""
+        if n_rows == 0:
+            return src, None, 0
+        nan = jnp.full((n_rows, gi.shape[0]), jnp.nan, problem.dtype)
+        tp = tq = nan
+        if m0:
+            tp = nan.at[:m0].set(start_trials[0][:, gi])
+            tq = nan.at[:m0].set(start_trials[1][:, gi])
+        n_trials = jnp.where(phase == 0, m0, 0)
+        if second is not None:
+            ap, aq, alt_p, alt_q = alternative_trials(src, opts.restart_min_angle_deg)
+            two = phase == 2
+            fresh = LMState.start(problem, ap, aq, src.s)
+            src = src.where(two, fresh)
+            tp, tq = jnp.where(two, alt_p, tp), jnp.where(two, alt_q, tq)
+            n_trials = jnp.where(two, N_TRIALS, n_trials)
+        return src, (tp, tq), n_trials
+
+    def block(phase):
+        def fn(carry, idx, valid, gi):
+            main, alt, sel2 = carry  # packed states (LMState.pack)
+            src = main[:, gi] if second is None else jnp.where(phase == 3, alt[:, gi],
+                                                                main[:, gi])
+            src, trials, n_trials = trials_of(phase, gi, LMState.unpack(src))
+            # Padding lanes (weight 0) start converged: cost 0, at the float floor.
+            src = eqx.tree_at(lambda st: st.cost, src, jnp.where(valid, src.cost, 0.0))
+            first = phase % 2 == 0
+            spent = jnp.max(jnp.where(valid, src.iters, 0))
+            steps = jnp.where(first, n_iter, jnp.maximum(budget - spent, 0))
+            stop = jnp.where(first & ((phase == 0) | whole), early, 0)
+            new = run_pass(problem.take(gi, valid), src, opts, steps, stop, trials, n_trials)
+            new = eqx.tree_at(lambda st: st.iters, new, new.iters + src.iters).pack()
+            # A continuation starts where the previous pass stopped and LM never increases
+            # the cost, so its result is taken (a cost comparison would hinge on rounding).
+            take = valid & jnp.isfinite(new[3])
+
+            def put(state, where):
+                old = state[:, gi]
+                return state.at[:, idx].set(jnp.where(where, new, old), mode="drop")
+
+            if second is None:
+                return put(main, take), alt, sel2
+            return put(main, take & (phase < 2)), put(alt, take & (phase >= 2)), sel2
+
+        return fn
+
+    def phase_body(phase, carry):
+        main, alt, sel2 = carry
+        if second is not None:
+            sel2 = jax.lax.cond(phase == 2, lambda: second(LMState.unpack(main)),
+                                lambda: sel2)
+        done_main, done_alt = main[5] > 0.5, alt[5] > 0.5
+        sel = jnp.select(
+            [phase == 0, phase == 1, phase == 2],
+            [active, active & ~done_main & refine, sel2],
+            sel2 & ~done_alt & (refine and whole),
+        )
+        return for_blocks(sel, size, (main, alt, sel2), block(phase))
+
+    n_phases = 4 if second is not None else 2
+    carry = (start.pack(), empty_state(start).pack(), none)
+    main, alt, sel2 = jax.lax.fori_loop(0, n_phases, phase_body, carry)
+    return LMState.unpack(main), LMState.unpack(alt), sel2

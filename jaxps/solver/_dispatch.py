@@ -1,0 +1,231 @@
+r"""How a solve runs: compiled calls, fixed-size chunks, sharding and the compilation cache.
+
+**Compiled once per chunk size.** The core is compiled per *chunk* of a bucketed size
+(`bucket_size`: 16 384 · 4ʲ pixels, at most ``chunk_size``), never per image: a new image
+size, a new mask or a new rig of the same K reuses the compiled function (the lights, the
+map's parameters, the thresholds and the iteration counts are traced arguments). Pixels to
+solve are gathered on the host, chunk by chunk, so memory grows with the chunk, not with the
+image: the whole image is never converted, cleaned or weighted at once, and the outputs are
+written into preallocated arrays in place (buffer donation).
+
+**Compiled once per machine.** [`enable_compilation_cache`][jaxps.enable_compilation_cache]
+turns on JAX's persistent compilation cache, so a later process loads the compiled solver
+from disk instead of compiling it again (the ``jaxps`` command line does this by default).
+
+**Under a transformation** (``jit``, ``grad``, ``vmap`` of ``solve``) all pixels are solved
+in one traced call (no host gathering), with the implicit-function-theorem gradients.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _xla
+from ._core import solve_core
+from ._observations import default_shadow_threshold, observations
+from ._problem import Problem
+from ._result import OUTPUT_FIELDS, SolveResult, assemble
+from ._start import host_table, uses_table
+from ._status import Status
+
+#: Smallest chunk (pixels) of a solve with the default ``chunk_size``: smaller images are
+#: padded to it, so that every image up to this size shares one compilation.
+MIN_BUCKET = 16384
+
+#: Environment variables of the persistent compilation cache.
+CACHE_DIR_ENV = "JAXPS_CACHE_DIR"
+NO_CACHE_ENV = "JAXPS_NO_COMPILATION_CACHE"
+
+
+def default_cache_dir() -> Path:
+    """``$JAXPS_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxps/jax`` (``~/.cache/jaxps/jax``)."""
+    if os.environ.get(CACHE_DIR_ENV):
+        return Path(os.environ[CACHE_DIR_ENV]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxps" / "jax"
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache in ``path`` (default:
+    `default_cache_dir`), for every compilation of this process from now on.
+
+    Compiled solvers are then stored on disk and loaded by later processes instead of being
+    compiled again (the first ``solve`` of a process drops from seconds to a fraction of a
+    second). Entries are keyed by JAX on the computation, the shapes, the compiler options
+    and the JAX version, so a stale entry is never used. Setting the environment variable
+    ``JAXPS_NO_COMPILATION_CACHE=1`` makes this a no-op (returns ``None``). From the API::
+
+        import jaxps
+        jaxps.enable_compilation_cache()          # ~/.cache/jaxps/jax
+        jaxps.enable_compilation_cache("/tmp/c")  # or a directory of your choice
+
+    **Returns** the cache directory, or ``None`` when disabled.
+    """
+    if os.environ.get(NO_CACHE_ENV, "").strip() not in ("", "0"):
+        return None
+    d = Path(path).expanduser() if path is not None else default_cache_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    # Cache everything the solver compiles (JAX's defaults skip entries that compiled in
+    # under a second, which is most of the small helpers).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    try:  # JAX decides once per process whether to use the cache: decide again now
+        from jax._src import compilation_cache
+
+        compilation_cache.reset_cache()
+    except (ImportError, AttributeError):  # pragma: no cover - other JAX versions
+        pass
+    return d
+
+
+def bucket_size(n: int, chunk_size: int) -> int:
+    """The chunk size for ``n`` pixels to solve: the smallest ``MIN_BUCKET · 4ʲ`` that holds
+    them, at most ``chunk_size`` (then the image runs in several chunks)."""
+    b = MIN_BUCKET
+    while b < n and b < chunk_size:
+        b *= 4
+    return int(min(b, chunk_size))
+
+
+def _chunk(rmap, lights, images, mask, imax, threshold, saturation, n_iter, refine_steps,
+           opts, min_lights, table=None):
+    """One chunk: ``images (K, C)``, ``mask (C,)``, ``imax (C,)`` or ``None`` → the per-pixel
+    outputs (`OUTPUT_FIELDS`), observations included; ``table`` the start's table when
+    built outside (`jaxps.solver._start.host_table`)."""
+    clean, sw, status0, active, n_used = observations(images, mask, threshold, saturation,
+                                                      min_lights)
+    out = solve_core(Problem.build(rmap, lights, clean, sw, imax), active, n_used, n_iter,
+                     refine_steps, opts, table)
+    out["status"] = jnp.where(active, out["status"], status0).astype(jnp.int8)
+    out["n_used"] = n_used
+    return out
+
+
+_chunk_default = eqx.filter_jit(_chunk)
+
+
+@functools.lru_cache(maxsize=4)
+def _chunk_with_options(options: tuple):
+    return eqx.filter_jit(_chunk, compiler_options=dict(options))
+
+
+def _compiled_chunk(rmap, dtype):
+    """The compiled chunk function: with `jaxps._xla.CPU_COMPILER_OPTIONS` on CPU for
+    float32 maps that declare them safe (`AbstractReflectanceMap.wide_vectors_safe`)."""
+    opts = _xla.CPU_COMPILER_OPTIONS
+    if opts and dtype == jnp.float32 and jax.default_backend() == "cpu" \
+            and rmap.wide_vectors_safe():
+        return _chunk_with_options(tuple(sorted(opts.items())))
+    return _chunk_default
+
+
+@eqx.filter_jit
+def _whole(rmap, lights, images, mask, imax, threshold, saturation, n_iter, refine_steps,
+           opts, min_lights, shape, backend):
+    if threshold is None:
+        threshold = default_shadow_threshold(images)
+    out = _chunk(rmap, lights, images, mask, imax, threshold, saturation, n_iter,
+                 refine_steps, opts, min_lights)
+    return assemble(out, shape, backend, imax is not None)
+
+
+def solve_traced(rmap, lights, images, mask, imax, threshold, saturation, n_iter,
+                 refine_steps, opts, min_lights, shape, backend) -> SolveResult:
+    """All pixels in one call (under an outer transformation, or for an empty image)."""
+    sat = jnp.asarray(jnp.inf if saturation is None else saturation, images.dtype)
+    thr = None if threshold is None else jnp.asarray(threshold, images.dtype)
+    return _whole(rmap, lights, images, mask, imax, thr, sat, n_iter, refine_steps, opts,
+                  min_lights, tuple(shape), backend)
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _put(outs, idx, vals, n):
+    """Write the first ``n`` rows of each chunk output into ``outs`` (in place) at ``idx``
+    (flat pixel indices; the rest of ``idx`` is out of range and dropped)."""
+    def one(o, v):
+        flat = o.reshape((-1,) + o.shape[o.ndim - v.ndim + 1:])
+        keep = jnp.arange(v.shape[0]) < n
+        return flat.at[jnp.where(keep, idx, flat.shape[0])].set(
+            v.astype(o.dtype), mode="drop").reshape(o.shape)
+
+    return {k: one(outs[k], vals[k]) for k in outs}
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _empty_outputs(shape, dtype):
+    """The outputs of an image before any chunk: zeros, status ``MASKED`` (one compiled
+    call: a dozen eager array creations each compiled a small program of their own)."""
+    kinds = {"float": dtype, "int8": jnp.int8, "int32": jnp.int32, "bool": bool}
+    outs = {k: jnp.zeros(tuple(shape) + tail, kinds[kind])
+            for k, (tail, kind) in OUTPUT_FIELDS.items()}
+    outs["status"] = jnp.full(tuple(shape), int(Status.MASKED), jnp.int8)
+    return outs
+
+
+def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_iter,
+                  refine_steps, opts, min_lights, shape, backend, chunk_size, progress,
+                  devices, dtype) -> SolveResult:
+    """Concrete inputs: the pixels in ``mask`` in chunks of `bucket_size` (host gathers,
+    one compiled function, outputs written in place).
+
+    ``images``: ``(K, N)`` NumPy array (any dtype; converted per chunk to ``dtype``);
+    ``mask``: ``(N,)`` bool NumPy array or ``None``; ``imax``: ``(N,)`` or ``None``."""
+    k, npx = images.shape
+    if threshold is None:
+        threshold = default_shadow_threshold(images)
+    thr = jnp.asarray(threshold, dtype)
+    sat = jnp.asarray(np.inf if saturation is None else saturation, dtype)
+    idx = None if mask is None else np.flatnonzero(mask)
+    n_solve = npx if idx is None else idx.size
+    outs = _empty_outputs(tuple(shape), jnp.dtype(dtype))
+    if n_solve == 0:
+        return assemble(outs, shape, backend, imax is not None)
+    sharding, n_dev = None, 1
+    if devices is not None:
+        devs = jax.devices() if devices == "all" else list(devices)
+        n_dev = len(devs)
+        if n_dev > 1:
+            mesh = jax.sharding.Mesh(np.asarray(devs), ("px",))
+            sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("px"))
+    size = bucket_size(n_solve, int(chunk_size))
+    size = -(-size // n_dev) * n_dev
+    fn = _compiled_chunk(rmap, dtype)
+    lights = jnp.asarray(lights, dtype)
+    # The start's table depends on the map and the lights only: built once per solve.
+    table = jnp.asarray(host_table(rmap, lights, dtype)) if uses_table(rmap, opts.init) else None
+    n_chunks = math.ceil(n_solve / size)
+    for c in range(n_chunks):
+        lo, hi = c * size, min((c + 1) * size, n_solve)
+        sel = np.arange(lo, hi) if idx is None else idx[lo:hi]
+        m = hi - lo
+        block = np.zeros((k, size), dtype)
+        block[:, :m] = images[:, lo:hi] if idx is None else images[:, sel]
+        valid = np.zeros(size, bool)
+        valid[:m] = True
+        im_c = None
+        if imax is not None:
+            im_c = np.ones(size, dtype)
+            im_c[:m] = imax[sel]
+        args = [jnp.asarray(block), jnp.asarray(valid), None if im_c is None else jnp.asarray(im_c)]
+        if sharding is not None:
+            args = [None if a is None else jax.device_put(a, sharding) for a in args]
+        res = fn(rmap, lights, *args, thr, sat, n_iter, refine_steps, opts, min_lights, table)
+        pos = np.full(size, npx, np.int64)
+        pos[:m] = sel
+        outs = _put(outs, jnp.asarray(pos), res, m)
+        if progress is not None:
+            jax.block_until_ready(outs["status"])  # report work done, not dispatched
+            progress(hi, n_solve)
+    return _assemble(outs, tuple(shape), backend, imax is not None)
+
+
+_assemble = jax.jit(assemble, static_argnums=(1, 2, 3))

@@ -1,0 +1,130 @@
+r"""The multi-start safeguard and the per-pixel ambiguity test (Theorem 6.1 seen per pixel).
+
+Selected pixels get a second LM run from the best of a few alternative starts at least
+``restart_min_angle_deg`` from the first solution (chosen by the LM loop itself: the
+candidates are its forced trials, [`jaxps.solver._lm`]). The better solution is kept
+(``restarted`` marks pixels where the second one won). If both explain the data equally
+well (costs within a factor 2, or both below the ``ambiguity_rtol`` floor) but lie more than
+``ambiguity_angle_deg`` apart, the pixel is ambiguous: two (I_max, n) explain it.
+
+Which pixels: all of them with K ≤ 4 lights (where Theorem 6.1's twin solutions occur) or
+with ``multistart="all"``; otherwise only suspicious ones — not converged, or a cost ten
+times the image's typical cost both per observation and relative to the pixel's brightness
+(the local minima of sharp lobes misfit systematically; noise alone does not put a pixel
+above both). Typical = a subsampled median (`jaxps._xla.subsampled_nanmedian`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._xla import subsampled_nanmedian
+from ._lm import LMState
+from ._options import SolverOptions
+from ._problem import Problem, normal_from_gradient
+
+
+def _dot3(a, b):
+    """``a · b`` of vectors given as component triples (elementwise)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def alternative_starts(p, q):
+    r"""Alternative starting gradients around the solutions ``p, q (N,)``: a list of 11
+    ``(p, q)`` pairs.
+
+    Same azimuth with the zenith moved by ±10°, ±20°, ±30° (clipped to [0°, 75°]), and five
+    fixed directions (zenith 45° at azimuths 0°, 90°, 180°, 270°, and the camera axis).
+    Written without inverse trigonometric functions: $|g| = \tan\theta$ and
+    $\tan(\theta + \delta) = (\tan\theta + \tan\delta)/(1 - \tan\theta\tan\delta)$
+    (XLA:CPU's vectorised ``atan`` crashed when compiled with 512-bit vectors).
+    """
+    t = jnp.sqrt(p * p + q * q)  # tan(zenith)
+    pos = t > 0
+    inv_t = jnp.where(pos, 1.0 / jnp.where(pos, t, 1.0), 0.0)
+    # Unit vector along g (the normal's azimuth + 180°); azimuth 0 at the camera axis.
+    up, uq = jnp.where(pos, p * inv_t, -1.0), q * inv_t
+    t_max = np.tan(np.deg2rad(75.0))
+    out = []
+    for off in (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0):
+        td = np.tan(np.deg2rad(off))
+        # θ + δ clipped to [0°, 75°]: below 0 where tan θ < -tan δ, above 75° where
+        # θ > 75° - δ (never for δ ≤ -15°, as θ < 90°).
+        tn = (t + td) / jnp.maximum(1.0 - t * td, 1e-30)
+        if off < 0:
+            tn = jnp.where(t <= -td, 0.0, tn)
+        if 75.0 - off < 90.0:
+            tn = jnp.where(t >= np.tan(np.deg2rad(75.0 - off)), t_max, tn)
+        tn = jnp.clip(tn, 0.0, t_max)
+        out.append((tn * up, tn * uq))
+    tf = np.tan(np.deg2rad(45.0))
+    for az in (0.0, 90.0, 180.0, 270.0):
+        cp, sp = -tf * np.cos(np.deg2rad(az)), -tf * np.sin(np.deg2rad(az))
+        out.append((jnp.full_like(p, cp), jnp.full_like(p, sp)))
+    out.append((jnp.zeros_like(p), jnp.zeros_like(p)))
+    return out
+
+
+#: Candidates of a second start beyond the first (which is the LM state's own point).
+N_TRIALS = 10
+
+
+def alternative_trials(first: LMState, min_angle_deg: float):
+    """The second start's candidates for the solutions of ``first`` (`alternative_starts`),
+    those within ``min_angle_deg`` of the solution set to NaN (never taken): the first
+    candidate ``(p, q)``, each ``(N,)``, and the others ``(tp, tq)``, each
+    ``(N_TRIALS, N)``, for the forced trials of the LM loop."""
+    n1 = normal_from_gradient(first.p, first.q)
+    min_cos = np.cos(np.deg2rad(min_angle_deg))
+    out = []
+    for cp, cq in alternative_starts(first.p, first.q):
+        far = _dot3(normal_from_gradient(cp, cq), n1) < min_cos
+        out.append((jnp.where(far, cp, jnp.nan), jnp.where(far, cq, jnp.nan)))
+    tp = jnp.stack([c[0] for c in out[1:]])
+    tq = jnp.stack([c[1] for c in out[1:]])
+    return out[0][0], out[0][1], tp, tq
+
+
+def whole_chunk(problem: Problem, opts: SolverOptions) -> bool:
+    """Whether every active pixel gets a second start (``multistart="all"``, or K ≤ 4)."""
+    return opts.multistart == "all" or problem.n_lights <= 4
+
+
+def second_starts(problem: Problem, active, opts: SolverOptions):
+    """``select(main) -> sel`` for [`solve_phases`][jaxps.solver._cascade.solve_phases]: the
+    pixels of the first solutions ``main`` that get a second start (module docs)."""
+
+    def select(first: LMState):
+        if whole_chunk(problem, opts):
+            return active
+        nobs, sq = problem.n_obs, problem.brightness
+        scale = sq / jnp.maximum(nobs, 1.0)
+        floor = 0.5 * nobs * (opts.ambiguity_rtol**2) * scale
+        per_obs = first.cost / jnp.maximum(nobs, 1.0)
+        rel = first.cost / jnp.maximum(scale, 1e-30)
+        high = ((per_obs > 10.0 * subsampled_nanmedian(per_obs, active))
+                & (rel > 10.0 * subsampled_nanmedian(rel, active)) & (first.cost > floor))
+        return active & (~first.done | high)
+
+    return select
+
+
+def compare(problem: Problem, first: LMState, alt: LMState, sel, opts: SolverOptions):
+    """Keep the better of the two solutions of every selected pixel: ``(state, ambiguous,
+    restarted)`` (module docs)."""
+    nobs, sq = problem.n_obs, problem.brightness
+    scale = sq / jnp.maximum(nobs, 1.0)
+    floor = 0.5 * nobs * (opts.ambiguity_rtol**2) * scale
+    eps_rel = 1e-10 if problem.dtype == jnp.float64 else 1e-5
+    # Costs closer than float resolution are ties: keep the first solution then.
+    tie = 0.5 * nobs * eps_rel**2 * scale
+    better = sel & jnp.isfinite(alt.cost) & (alt.cost < first.cost * (1.0 - 1e-3) - tie)
+    c_best = jnp.minimum(first.cost, alt.cost)
+    c_other = jnp.maximum(first.cost, alt.cost)
+    both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
+    cos_apart = _dot3(normal_from_gradient(alt.p, alt.q), normal_from_gradient(first.p, first.q))
+    apart = cos_apart < np.cos(np.deg2rad(opts.ambiguity_angle_deg))
+    ambiguous = sel & both_fit & apart & first.done & alt.done
+    return first.where(better, alt), ambiguous, better & apart

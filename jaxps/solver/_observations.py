@@ -1,0 +1,73 @@
+r"""The usable-observation rule, shared by [`jaxps.solve`][] and [`jaxps.fit`][].
+
+An observation $I_{lp}$ is *valid* when finite and non-negative, and *usable* when also above
+the shadow threshold (darker ones are taken as shadowed and dropped; default
+$10^{-3}\max I$ over the valid values of the whole image) and below ``saturation``. Per
+pixel (solver only): any invalid observation → ``INVALID_INPUT``; fewer than ``min_lights``
+usable → ``TOO_FEW_LIGHTS``, or ``SATURATED`` when enough were lit but saturated; outside
+the mask → ``MASKED``. Everything is vectorised over the lights (no per-light code).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._status import Status
+
+#: Default shadow threshold as a fraction of the brightest valid observation.
+SHADOW_FRACTION = 1e-3
+
+
+def default_shadow_threshold(images):
+    """``SHADOW_FRACTION × max`` over the finite, non-negative values of ``images`` (any
+    shape; NumPy arrays are reduced on the host without a copy, others with JAX). 0 when
+    there is none."""
+    if isinstance(images, np.ndarray):
+        peak = 0.0
+        # In slices: a 25-megapixel stack is reduced without a whole-image temporary.
+        flat = images.reshape(images.shape[0], -1) if images.ndim > 1 else images[None]
+        step = max(1, (1 << 22) // max(flat.shape[0], 1))
+        for i in range(0, flat.shape[1], step):
+            v = flat[:, i : i + step]
+            with np.errstate(invalid="ignore"):
+                ok = np.isfinite(v) & (v >= 0)
+            if ok.any():
+                peak = max(peak, float(np.max(v, where=ok, initial=0.0)))
+        return SHADOW_FRACTION * peak
+    x = jnp.asarray(images)
+    valid = jnp.isfinite(x) & (x >= 0)
+    return SHADOW_FRACTION * jnp.max(jnp.where(valid, x, 0.0), initial=0.0)
+
+
+def usable(images, threshold, saturation=None):
+    """``(valid, clean, usable)`` for observations ``images`` (any shape): valid (finite,
+    non-negative), the values with invalid ones set to 0, and usable (valid, above
+    ``threshold``, below ``saturation`` if given)."""
+    valid = jnp.isfinite(images) & (images >= 0)
+    clean = jnp.where(valid, images, 0.0)
+    ok = valid & (clean > threshold)
+    if saturation is not None:
+        ok = ok & (clean < saturation)
+    return valid, clean, ok
+
+
+def observations(images, mask, threshold, saturation, min_lights):
+    """The solver's view of the observations ``images (K, N)`` of the pixels in
+    ``mask (N,)``: ``(clean, sw)`` ``(K, N)`` (the cleaned values and the 0/1 square-root
+    weights, 0 outside active pixels) and ``(status, active, n_used)`` ``(N,)`` (the
+    pre-solve status, whether the pixel is solved, its usable count). ``saturation`` may
+    be ``inf`` (none)."""
+    valid, clean, ok = usable(images, threshold, saturation)
+    lit = valid & (clean > threshold)
+    n_lit = jnp.sum(lit, axis=0, dtype=jnp.int32)
+    n_used = jnp.sum(ok, axis=0, dtype=jnp.int32)
+    status = jnp.full(images.shape[1], int(Status.CONVERGED), jnp.int32)
+    few = n_used < min_lights
+    status = jnp.where(few, int(Status.TOO_FEW_LIGHTS), status)
+    status = jnp.where(few & (n_lit >= min_lights), int(Status.SATURATED), status)
+    status = jnp.where(jnp.all(valid, axis=0), status, int(Status.INVALID_INPUT))
+    status = jnp.where(mask, status, int(Status.MASKED))
+    active = status == int(Status.CONVERGED)
+    sw = jnp.where(ok & active[None, :], 1.0, 0.0).astype(clean.dtype)
+    return clean, sw, status, active, n_used

@@ -1,0 +1,138 @@
+"""The solver's options: one object, validated once, with every dtype-dependent default
+computed here (`SolverOptions.resolve`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from ._start import INIT_MODES
+
+__all__ = ["SolverOptions", "BACKENDS", "LOSSES"]
+
+BACKENDS = ("fused", "optimistix", "jaxopt")
+LOSSES = ("l2", "huber", "cauchy")
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverOptions:
+    """Everything about a solve that is fixed at compile time (hashable: a static argument
+    of the compiled calls). The iteration counts are *not* here: they are traced, so that
+    changing them does not recompile. Field meanings: see [`jaxps.solve`][]."""
+
+    backend: str = "fused"
+    multistart: bool | str = True
+    init: str = "auto"
+    max_rotation: float = 0.2
+    xtol: float = 1e-4
+    xtol_std: float = 0.05
+    noise_std: float | None = None
+    ambiguity_angle_deg: float = 2.0
+    ambiguity_rtol: float = 1e-3
+    identifiability_tol: float = 1e-3
+    loss: str = "l2"
+    robust_scale: float | None = None
+    irls_passes: int = 3
+    restart_min_angle_deg: float = 8.0
+    refine: bool = True
+    differentiable: bool = False
+    library_max_steps: int = 100
+    library_rtol: float = 1e-5
+    library_atol: float = 1e-6
+    library_tol: float = 1e-5
+
+    @property
+    def fused(self) -> bool:
+        return self.backend == "fused"
+
+    @staticmethod
+    def default_max_steps(backend: str, f64: bool) -> int:
+        """LM iterations of the first pass: fused 12 (float32) / 20 (float64); library
+        backends 100."""
+        return (20 if f64 else 12) if backend == "fused" else 100
+
+    @classmethod
+    def resolve(
+        cls,
+        *,
+        f64: bool,
+        backend: str = "fused",
+        multistart=True,
+        init: str = "auto",
+        max_rotation: float = 0.2,
+        xtol: float | None = None,
+        xtol_std: float | None = None,
+        noise_std: float | None = None,
+        ambiguity_angle_deg: float = 2.0,
+        ambiguity_rtol: float = 1e-3,
+        identifiability_tol: float = 1e-3,
+        loss: str = "l2",
+        robust_scale: float | None = None,
+        refine: bool = True,
+        differentiable: bool = False,
+        max_steps: int = 100,
+    ) -> SolverOptions:
+        """Validate the user's options and fill in the defaults for the dtype (``f64``:
+        float64). **Raises** ``ValueError`` naming the option and the allowed values."""
+        if backend not in BACKENDS:
+            raise ValueError(f"solve: backend must be one of {BACKENDS}, got {backend!r}")
+        if loss not in LOSSES:
+            raise ValueError(f"solve: loss must be 'l2', 'huber' or 'cauchy', got {loss!r}")
+        if init not in INIT_MODES:
+            raise ValueError(f"solve: init must be one of {INIT_MODES}, got {init!r}")
+        return cls(
+            backend=backend,
+            multistart=_multistart_mode(multistart),
+            init=init,
+            max_rotation=_positive("max_rotation", max_rotation),
+            xtol=_positive("xtol", xtol if xtol is not None else (1e-10 if f64 else 1e-4)),
+            xtol_std=_non_negative(
+                "xtol_std", xtol_std if xtol_std is not None else (0.0 if f64 else 0.05)
+            ),
+            noise_std=None if noise_std is None else _positive("noise_std", noise_std),
+            ambiguity_angle_deg=_non_negative("ambiguity_angle_deg", ambiguity_angle_deg),
+            ambiguity_rtol=_non_negative("ambiguity_rtol", ambiguity_rtol),
+            identifiability_tol=_non_negative("identifiability_tol", identifiability_tol),
+            loss=loss,
+            robust_scale=None if robust_scale is None else _positive("robust_scale", robust_scale),
+            refine=bool(refine),
+            differentiable=bool(differentiable),
+            library_max_steps=int(max_steps) if backend != "fused" else 0,
+            library_rtol=1e-8 if f64 else 1e-5,
+            library_atol=1e-10 if f64 else 1e-6,
+            library_tol=1e-12 if f64 else 1e-5,
+        )
+
+
+def _number(name, v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"solve: {name} must be a number, got {v!r}") from None
+    if not math.isfinite(f):
+        raise ValueError(f"solve: {name} must be finite, got {v!r}")
+    return f
+
+
+def _positive(name, v) -> float:
+    f = _number(name, v)
+    if f <= 0:
+        raise ValueError(f"solve: {name} must be > 0, got {v!r}")
+    return f
+
+
+def _non_negative(name, v) -> float:
+    f = _number(name, v)
+    if f < 0:
+        raise ValueError(f"solve: {name} must be >= 0, got {v!r}")
+    return f
+
+
+def _multistart_mode(m):
+    if m is True or m == "auto":
+        return True
+    if m is False or m is None or m == "off":
+        return False
+    if m == "all":
+        return "all"
+    raise ValueError(f"solve: multistart must be True/'auto', 'all' or False, got {m!r}")

@@ -1,0 +1,88 @@
+"""The result object of [`jaxps.solve`][] and its assembly from the per-pixel outputs."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ..geometry import angular_error_deg
+from ._status import Status, status_counts
+
+__all__ = ["SolveResult", "OUTPUT_FIELDS", "assemble"]
+
+
+class SolveResult(eqx.Module):
+    """Per-pixel solution of [`jaxps.solve`][] (pixel shape ``S``, e.g. ``(H, W)``)."""
+
+    normals: Float[Array, "*S 3"]
+    """Unit normals in the SPEC §1 frame; the zero vector where nothing was solved
+    (``MASKED``, ``TOO_FEW_LIGHTS``, ``SATURATED``, ``INVALID_INPUT``)."""
+    imax: Float[Array, "*S"]
+    """$I_{\\max}$: estimated (eq. 16) or the given value (eq. 17); 0 where not solved."""
+    ok: Bool[Array, "*S"]
+    """True where ``status == CONVERGED``: the solution is trustworthy."""
+    status: Int[Array, "*S"]
+    """[`Status`][jaxps.Status] codes (int8)."""
+    residual: Float[Array, "*S"]
+    """RMS residual over the used observations, in image intensity units."""
+    n_used: Int[Array, "*S"]
+    """Number of usable observations (lit, unsaturated, valid)."""
+    iterations: Int[Array, "*S"]
+    """LM iterations until convergence (of the kept start)."""
+    normal_std_deg: Float[Array, "*S"]
+    """Gauss–Newton angular standard deviation of the normal, degrees."""
+    imax_std: Float[Array, "*S"]
+    """Gauss–Newton standard deviation of $I_{\\max}$ (0 for eq. 17)."""
+    identifiability: Float[Array, "*S"]
+    """Normalised Gram determinant of the local Jacobian, in [0, 1]; near 0 = locally
+    ambiguous (Theorem 6.1's $J \\approx 0$)."""
+    restarted: Bool[Array, "*S"]
+    """True where the multi-start safeguard found a better solution than the first run."""
+    backend: str = eqx.field(static=True, default="fused")
+    normalized: bool = eqx.field(static=True, default=False)
+
+    def summary(self) -> dict[str, int]:
+        """Pixel counts per status, e.g. ``{"CONVERGED": 4000, "MASKED": 96}``."""
+        return status_counts(self.status)
+
+    def angular_error_deg(self, normals_true: ArrayLike) -> Array:
+        """Angle in degrees between the solution and ``normals_true`` (NaN where not ok)."""
+        err = angular_error_deg(self.normals, jnp.asarray(normals_true, self.normals.dtype))
+        return jnp.where(self.ok, err, jnp.nan)
+
+
+#: The per-pixel outputs of the core: name → (trailing shape, dtype kind), in the order of
+#: `SolveResult`.
+OUTPUT_FIELDS = {
+    "normals": ((3,), "float"),
+    "imax": ((), "float"),
+    "status": ((), "int8"),
+    "residual": ((), "float"),
+    "n_used": ((), "int32"),
+    "iterations": ((), "int32"),
+    "normal_std_deg": ((), "float"),
+    "imax_std": ((), "float"),
+    "identifiability": ((), "float"),
+    "restarted": ((), "bool"),
+}
+
+
+def assemble(out: dict, shape, backend: str, normalized: bool) -> SolveResult:
+    """A `SolveResult` from the per-pixel outputs ``out`` (each ``(N, ...)`` or already of
+    the pixel shape), reshaped to ``shape``."""
+    shape = tuple(shape)
+
+    def rs(name):
+        v = out[name]
+        tail = OUTPUT_FIELDS[name][0]
+        return v if v.shape == shape + tail else v.reshape(shape + tail)
+
+    status = rs("status")
+    return SolveResult(
+        normals=rs("normals"), imax=rs("imax"), ok=status == int(Status.CONVERGED),
+        status=status, residual=rs("residual"), n_used=rs("n_used"),
+        iterations=rs("iterations"), normal_std_deg=rs("normal_std_deg"),
+        imax_std=rs("imax_std"), identifiability=rs("identifiability"),
+        restarted=rs("restarted"), backend=backend, normalized=normalized,
+    )
