@@ -119,9 +119,8 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
 
     def block(phase):
         def fn(carry, idx, valid, gi):
-            main, alt, sel2 = carry  # packed states (LMState.pack)
-            src = main[:, gi] if second is None else jnp.where(phase == 3, alt[:, gi],
-                                                                main[:, gi])
+            states, sel2 = carry  # (2, F, N): the packed main and alt states
+            src = states[(phase == 3).astype(jnp.int32)][:, gi]
             src, trials, n_trials = trials_of(phase, gi, LMState.unpack(src))
             # Padding lanes (weight 0) start converged: cost 0, at the float floor.
             src = eqx.tree_at(lambda st: st.cost, src, jnp.where(valid, src.cost, 0.0))
@@ -135,30 +134,32 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
             # the cost, so its result is taken (a cost comparison would hinge on rounding).
             take = valid & jnp.isfinite(new[3])
 
-            def put(state, where):
-                old = state[:, gi]
-                return state.at[:, idx].set(jnp.where(where, new, old), mode="drop")
-
-            if second is None:
-                return put(main, take), alt, sel2
-            return put(main, take & (phase < 2)), put(alt, take & (phase >= 2)), sel2
+            # Written into main (phases 0, 1) or alt (2, 3): one gather and one scatter.
+            which = (phase >= 2).astype(jnp.int32)
+            old = states[which][:, gi]
+            new = jnp.where(take, new, old)
+            return states.at[which, :, idx].set(new.T, mode="drop"), sel2
 
         return fn
 
     def phase_body(phase, carry):
-        main, alt, sel2 = carry
+        states, sel2 = carry
         if second is not None:
-            sel2 = jax.lax.cond(phase == 2, lambda: second(LMState.unpack(main)),
+            sel2 = jax.lax.cond(phase == 2, lambda: second(LMState.unpack(states[0])),
                                 lambda: sel2)
-        done_main, done_alt = main[5] > 0.5, alt[5] > 0.5
+        done_main, done_alt = states[0, 5] > 0.5, states[-1, 5] > 0.5
         sel = jnp.select(
             [phase == 0, phase == 1, phase == 2],
             [active, active & ~done_main & refine, sel2],
             sel2 & ~done_alt & (refine and whole),
         )
-        return for_blocks(sel, size, (main, alt, sel2), block(phase))
+        return for_blocks(sel, size, (states, sel2), block(phase))
 
     n_phases = 4 if second is not None else 2
-    carry = (start.pack(), empty_state(start).pack(), none)
-    main, alt, sel2 = jax.lax.fori_loop(0, n_phases, phase_body, carry)
-    return LMState.unpack(main), LMState.unpack(alt), sel2
+    if second is None:  # no alt state to carry
+        states = start.pack()[None]
+    else:
+        states = jnp.stack([start.pack(), empty_state(start).pack()])
+    states, sel2 = jax.lax.fori_loop(0, n_phases, phase_body, (states, none))
+    alt = LMState.unpack(states[1]) if second is not None else empty_state(start)
+    return LMState.unpack(states[0]), alt, sel2
