@@ -32,7 +32,7 @@ from .. import lights as _lights_mod
 from ._errors import DataError
 from ._images import load_images, read_image, to_grey
 from ._lights import check_directions, check_intensities, read_table
-from ._linearize import divide_intensities as _divide
+from ._linearize import _divide_in_place as _divide  # the loader owns its images
 from ._linearize import linearize as _linearize
 from ._maps import decode_normal_map, encode_normal_map
 from ._png import decode_png, read_png_file

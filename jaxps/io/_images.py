@@ -358,16 +358,25 @@ def channel_albedo(images, shading, *, mask=None) -> np.ndarray:
 
     **Returns:** ``(H, W, C)`` albedo (0 where no light shades the pixel).
     """
-    i = np.asarray(images, dtype=float)
-    s = np.asarray(shading, dtype=float)
+    i = np.asarray(images)
+    s = np.asarray(shading)
     if i.ndim != 4 or s.shape != i.shape[:3]:
         raise ValueError(
             f"channel_albedo: need images (K, H, W, C) and shading (K, H, W), got {i.shape} "
             f"and {s.shape}"
         )
-    num = np.einsum("khwc,khw->hwc", i, s)
-    den = np.einsum("khw,khw->hw", s, s)
-    rho = np.where(den[..., None] > 0, num / np.where(den > 0, den, 1.0)[..., None], 0.0)
-    if mask is not None:
-        rho = np.where(np.asarray(mask, bool)[..., None], rho, 0.0)
+    k, h, w, c = i.shape
+    inside = np.ones((h, w), bool) if mask is None else np.asarray(mask, bool)
+    rows, cols = np.nonzero(inside)
+    # Only the pixels inside the mask, light by light, accumulated in float64: no float64
+    # copy of the whole stack (a 96-image 612×512 colour stack: 0.7 GB).
+    num = np.zeros((rows.size, c))
+    den = np.zeros(rows.size)
+    for light in range(k):
+        sl = s[light, rows, cols].astype(np.float64)
+        num += i[light, rows, cols].astype(np.float64) * sl[:, None]
+        den += sl * sl
+    rho = np.zeros((h, w, c))
+    pos = den > 0
+    rho[rows[pos], cols[pos]] = num[pos] / den[pos, None]
     return rho

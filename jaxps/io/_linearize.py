@@ -110,11 +110,17 @@ def divide_intensities(images, intensities) -> np.ndarray:
       grey images with ``(K, C)`` intensities the channel mean is used (exact when the channels
       are equal; otherwise divide the colour images first, then convert with `to_grey`).
 
-    **Returns:** array of the images' shape and float type.
+    **Returns:** array of the images' shape and float type (a new array; the input is not
+    modified).
     """
     a = np.asarray(images)
-    if not np.issubdtype(a.dtype, np.floating):
-        a = a.astype(np.float64)
+    a = np.array(a, dtype=a.dtype if np.issubdtype(a.dtype, np.floating) else np.float64)
+    return _divide_in_place(a, intensities)
+
+
+def _divide_in_place(a: np.ndarray, intensities) -> np.ndarray:
+    """`divide_intensities` on a float array ``a`` the caller owns, in place (no float64
+    temporaries: a 96-image 612×512 colour stack would need 0.7 GB more). Returns ``a``."""
     e = np.asarray(intensities, dtype=np.float64)
     if e.ndim == 2 and e.shape[1] == 1:
         e = e[:, 0]
@@ -127,7 +133,8 @@ def divide_intensities(images, intensities) -> np.ndarray:
     if a.ndim == 3:
         if e.ndim == 2:
             e = e.mean(axis=1)
-        return (a / e[:, None, None]).astype(a.dtype)
+        a /= e.astype(a.dtype)[:, None, None]
+        return a
     if a.ndim != 4:
         raise ValueError(f"divide_intensities: images must be (K, H, W[, C]), got {a.shape}")
     if e.ndim == 1:
@@ -136,4 +143,5 @@ def divide_intensities(images, intensities) -> np.ndarray:
         raise ValueError(
             f"divide_intensities: {e.shape[1]} intensity channels for {a.shape[-1]} image channels"
         )
-    return (a / e[:, None, None, :]).astype(a.dtype)
+    a /= e.astype(a.dtype)[:, None, None, :]
+    return a

@@ -225,7 +225,6 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
         if progress is not None:
             jax.block_until_ready(outs["status"])  # report work done, not dispatched
             progress(hi, n_solve)
-    return _assemble(outs, tuple(shape), backend, imax is not None)
-
-
-_assemble = jax.jit(assemble, static_argnums=(1, 2, 3))
+    # Not jitted: the outputs already have the image's shape, and a compiled call copied
+    # several of them (5000², K = 8: +0.5 GB), donated or not.
+    return assemble(outs, tuple(shape), backend, imax is not None)
