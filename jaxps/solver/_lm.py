@@ -85,8 +85,9 @@ class LMState(eqx.Module):
 
     def pack(self) -> Float[Array, "F N"]:
         """The state as one ``(F, N)`` array (``F = 7 + 10`` fields, flags and counts as
-        floats: exact): a gather or scatter of a block is then one operation instead of
-        seventeen (measured: 5 ms of an 8-block pass over 65 536 pixels went to those)."""
+        floats: exact), so that a block's gather or scatter is one operation instead of
+        seventeen (with the main and second-start states stacked in one array as well, the
+        8-block first pass over 65 536 pixels went from 83 to 71 ms, K = 8)."""
         fields = [self.p, self.q, self.s, self.cost, self.lam, self.done, self.iters]
         fields += [self.sums[k] for k in SUM_KEYS]
         return jnp.stack([f.astype(self.p.dtype) for f in fields])
@@ -100,18 +101,6 @@ class LMState(eqx.Module):
     def where(self, take, other: LMState) -> LMState:
         """Elementwise: ``other`` where ``take``, else this state."""
         return jax.tree_util.tree_map(lambda a, b: jnp.where(take, b, a), self, other)
-
-    def at(self, idx) -> LMState:
-        return jax.tree_util.tree_map(lambda a: a[idx], self)
-
-    def scatter(self, idx, take, new: LMState) -> LMState:
-        """This state with ``new`` written at ``idx`` where ``take`` (``idx`` padded with
-        out-of-range entries, which are dropped)."""
-        def put(cur, v):
-            old = cur[jnp.minimum(idx, cur.shape[0] - 1)]
-            return cur.at[idx].set(jnp.where(take, v, old), mode="drop")
-
-        return jax.tree_util.tree_map(put, self, new)
 
 
 def levenberg_marquardt(
