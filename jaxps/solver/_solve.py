@@ -106,9 +106,8 @@ def solve(
     - ``init``: the starting normals. ``"lambertian"``: Lambertian least squares on the
       usable observations. ``"table"``: per pixel the better (lower reduced cost) of that
       and the map's inverse-Lambertian table, which undoes the distortion a forescatter
-      lobe puts into the Lambertian estimate (see [`jaxps.solver._start`]; about 2 ms
-      per chunk of 65 536 px for the table and the two cost evaluations, and ~40 % fewer
-      LM iterations for eq. 12). ``"auto"`` (default): ``"lambertian"`` for Lambertian
+      lobe puts into the Lambertian estimate (see [`jaxps.solver._start`]; ~40 % fewer
+      LM iterations for eq. 12; the two starts are the LM loop's first trials). ``"auto"`` (default): ``"lambertian"`` for Lambertian
       maps, else ``"table"``.
     - ``shadow_threshold``: observations ≤ this are dropped as shadowed (default
       ``1e-3 × max(images)``).

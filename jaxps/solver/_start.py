@@ -23,9 +23,11 @@ $u$ starts from $g_b + A_b(u - u_b)$: $\mathcal L^{-1}$ to first order within th
 Where $\mathcal L$ folds (several normals with one estimate, e.g. Phong lobes) or a pixel's
 usable lights differ from the lit ones, the entry can be wrong, so each pixel starts from
 whichever of the two candidates has the lower reduced cost (eq. 16 with $I_{\max}$
-projected out, or eq. 17). Measured (K = 8, 256², eq. 12, float32, noise-free / 1 %):
+projected out, or eq. 17): the LM loop evaluates both as its first trials
+([`jaxps.solver._lm`]). Measured (K = 8, 256², eq. 12, float32, noise-free / 1 %):
 median start error 7.5° → 0.21° / 0.62°, worst 23° → 3.8° / 10°; LM iterations 4.0 → 2.2
-on average (max 11 → 4); the start costs ~2 ms (table ~0.4, two cost evaluations ~1).
+on average (max 11 → 4). For concrete inputs the table is built once per solve on the host
+(`host_table`); under a transformation, in the traced solve.
 """
 
 from __future__ import annotations
