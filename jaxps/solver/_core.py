@@ -36,15 +36,13 @@ def _irls(problem: Problem, state, opts: SolverOptions, n_iter):
     last pass are the problem's)."""
     base = problem.sw > 0
     scale_px = None
-    if opts.robust_scale is None:  # 5 % of the pixel's brightest usable value
-        brightest = jnp.max(problem.rows(jnp.where(base, problem.images, 0.0)), axis=0)
-        scale_px = problem.blocks(jnp.broadcast_to(0.05 * brightest + 1e-12,
-                                                   (problem.lights.size // 3, brightest.size)))
+    if opts.robust_scale is None:  # 5 % of the pixel's brightest usable value, (N,)
+        scale_px = 0.05 * jnp.max(problem.rows(jnp.where(base, problem.images, 0.0)), axis=0)
+        scale_px = scale_px + 1e-12
     for _ in range(opts.irls_passes):
         r = problem.blocks(model_rows(problem.rmap, problem.lights.reshape(-1, 3), state.p,
                                       state.q))
-        s = problem.blocks(jnp.broadcast_to(state.s, (problem.lights.size // 3, state.s.size)))
-        e = r * s - problem.images
+        e = r * state.s - problem.images  # (nb, B, N); per-pixel arrays broadcast on N
         u = jnp.abs(e) / (opts.robust_scale if scale_px is None else scale_px)
         if opts.loss == "huber":
             w = jnp.where(u <= 1.0, 1.0, 1.0 / jnp.maximum(u, 1.0))
