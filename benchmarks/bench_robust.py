@@ -24,7 +24,12 @@ trimmed LS) and the jaxps rows of ``JAXPS_METHODS`` below (`jaxps.solve` with a 
 plain and with ``loss="cauchy"``, and "jaxps auto": what ``jaxps solve --map auto`` runs —
 `jaxps.fit.joint` of a three-lobed Torrance–Sparrow map on a 1500-pixel subsample, then
 `jaxps.solve` with the fitted map). ``--jaxps-kwargs '{"robust": true}'`` passes extra
-keywords to every jaxps call (for options the solver may grow). Errors are over the mask;
+keywords to every jaxps call (for options the solver may grow). Two **bound** rows say what
+no method of its kind can beat on the render: Lambertian least squares on exactly the
+observations that are diffuse within 3σ (an oracle that knows the shadows and highlights),
+and the robust solve with the generating Cook–Torrance map itself. ``--scene`` picks the
+specular preset (`SCENES`): ``narrow`` (the issue's m = 0.08, F0 = 0.2) or ``broad``
+(m = 0.15, F0 = 0.5, k_s = 2). Errors are over the mask;
 unsolved pixels count as 90°. Times are wall-clock of one call (jaxps: the first call,
 compile included, and for the solve rows a second, warm call; px/s from the warm call where
 there is one).
@@ -32,6 +37,7 @@ there is one).
     python benchmarks/bench_robust.py                       # 128², 50 lights
     python benchmarks/bench_robust.py --size 256 --lights 96 --write /tmp/stress
     python benchmarks/bench_robust.py --methods LS SBL "jaxps auto"
+    python benchmarks/bench_robust.py --scene broad
 """
 
 from __future__ import annotations
@@ -155,11 +161,23 @@ def occluder_visibility(size: int, lights: np.ndarray, half_angle: float = 15.0,
     return (cos_ang < np.cos(np.deg2rad(half_angle))).astype(float)
 
 
+#: Specular presets of the scene (Cook–Torrance parameters): ``narrow`` is the issue's
+#: description (Beckmann m = 0.08, F0 = 0.2), ``broad`` a wider, stronger lobe (m = 0.15,
+#: F0 = 0.5, twice the specular weight: 4x as many highlight observations) where trimming
+#: the highlights away costs the Lambertian baselines accuracy.
+SCENES = {
+    "narrow": dict(roughness=0.08, f0=0.2, k_s=1.0),
+    "broad": dict(roughness=0.15, f0=0.5, k_s=2.0),
+}
+
+
 def render_scene(size: int, k: int, *, noise: float = 0.003, seed: int = 0,
                  roughness: float = 0.08, f0: float = 0.2, k_s: float = 1.0,
-                 occluder_deg: float = 15.0):
+                 occluder_deg: float = 15.0, return_truth: bool = False):
     """The stress scene: ``images (K, H, W)`` float32 in [0, 1], ``lights (K, 3)``,
-    ``normals (H, W, 3)``, ``mask (H, W)`` and scene statistics."""
+    ``normals (H, W, 3)``, ``mask (H, W)`` and scene statistics; with ``return_truth`` also
+    a dict with the generating map ``rmap`` (float32 `CookTorrance`), the noise-free
+    ``diffuse (K, H, W)`` part of the images (occluder included) and the noise ``sigma``."""
     lights = stress_lights(k)
     height, normals, mask = bumpy_sphere(size)
     imax = 0.6 * albedo_map(size) * mask
@@ -190,7 +208,25 @@ def render_scene(size: int, k: int, *, noise: float = 0.003, seed: int = 0,
         "highlight (> 10 % above diffuse)": float(np.mean((clean - diffuse)[m] > 0.1 * diffuse[m])),
         "saturated": float(np.mean(images[np.broadcast_to(mask[None], images.shape)] >= 1.0)),
     }
+    if return_truth:
+        truth = dict(rmap=rf.CookTorrance(k_d=1.0, k_s=k_s, roughness=roughness, f0=f0),
+                     diffuse=(diffuse * vis).astype(np.float32),
+                     sigma=noise * float(imax.max()))
+        return images, lights, normals, mask, stats, truth
     return images, lights, normals, mask, stats
+
+
+def oracle_lambertian(images, lights, diffuse, sigma):
+    """The bound of every Lambertian estimator: least squares on exactly the observations
+    that are diffuse within noise (\|I - diffuse\| < 3 sigma, diffuse > 0), as if an oracle
+    knew the shadows and highlights. ``images, diffuse (K, N)``; returns normals ``(N, 3)``."""
+    w = ((np.abs(images - diffuse) < 3.0 * sigma) & (diffuse > 0)).astype(np.float64)
+    a = np.asarray(lights, np.float64)
+    ata = np.einsum("kn,ki,kj->nij", w, a, a) + 1e-12 * np.eye(3)
+    atb = np.einsum("kn,ki,kn->ni", w, a, images.astype(np.float64))
+    x = np.linalg.solve(ata, atb[..., None])[..., 0]
+    nrm = np.linalg.norm(x, axis=1, keepdims=True)
+    return np.where(nrm > 0, x / np.where(nrm > 0, nrm, 1.0), 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -203,8 +239,11 @@ def main(argv=None):
     ap.add_argument("--lights", type=int, default=50, help="number of lights (default 50)")
     ap.add_argument("--noise", type=float, default=0.003, help="noise std / max I_max")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scene", choices=sorted(SCENES), default="narrow",
+                    help="specular preset (SCENES): narrow (the issue's m = 0.08) or broad")
     ap.add_argument("--methods", nargs="*", default=None,
-                    help=f"rows to run (default all): {', '.join([*BASELINES, *JAXPS_METHODS])}")
+                    help=f"rows to run (default all): {', '.join([*BASELINES, *JAXPS_METHODS])}, "
+                         "bounds")
     ap.add_argument("--jaxps-kwargs", default="{}",
                     help="JSON dict of extra keyword arguments for every jaxps.solve call")
     ap.add_argument("--no-warm", action="store_true", help="jaxps rows: first call only")
@@ -212,17 +251,20 @@ def main(argv=None):
     args = ap.parse_args(argv)
     kwargs = json.loads(args.jaxps_kwargs)
     names = args.methods or [*BASELINES, *JAXPS_METHODS]
+    names = [n for n in names if n != "bounds"]
     unknown = [n for n in names if n not in BASELINES and n not in JAXPS_METHODS]
     if unknown:
         ap.error(f"unknown method(s) {unknown}")
 
     t0 = time.perf_counter()
-    images, lights, normals, mask, stats = render_scene(args.size, args.lights, noise=args.noise,
-                                                        seed=args.seed)
+    preset = SCENES[args.scene]
+    images, lights, normals, mask, stats, truth = render_scene(
+        args.size, args.lights, noise=args.noise, seed=args.seed, return_truth=True, **preset)
     npx = int(mask.sum())
-    print(f"stress scene: bumpy sphere {args.size}², {npx} pixels, {args.lights} lights at "
-          f"zenith 15-47°, Cook-Torrance m = 0.08, 16-bit, noise {100 * args.noise:g} % "
-          f"(rendered in {time.perf_counter() - t0:.1f} s)")
+    print(f"stress scene ({args.scene}): bumpy sphere {args.size}², {npx} pixels, "
+          f"{args.lights} lights at zenith 15-47°, Cook-Torrance m = {preset['roughness']:g}, "
+          f"F0 = {preset['f0']:g}, k_s = {preset['k_s']:g}, 16-bit, noise "
+          f"{100 * args.noise:g} % (rendered in {time.perf_counter() - t0:.1f} s)")
     print("observations of lit (n·l > 0) pixels: " + ", ".join(
         f"{k} {100 * v:.1f} %" for k, v in stats.items()))
     if args.write:
@@ -252,14 +294,31 @@ def main(argv=None):
         e = rows[-1][1]
         print(f"  {name}: mean {e.mean():.2f}°", file=sys.stderr, flush=True)
 
+    if not args.methods or "bounds" in args.methods:
+        # What no method of its kind can beat on this render: the oracle Lambertian LS (the
+        # shadows and highlights known) and a robust solve with the generating map itself.
+        est = oracle_lambertian(images[:, mask], lights, truth["diffuse"][:, mask],
+                                truth["sigma"])
+        rows.append(("bound: oracle-inlier Lambertian LS", angular_errors(est, gt), 0.0, None,
+                     "numpy; the observations within 3σ of the diffuse part"))
+        t = time.perf_counter()
+        n, note = _solve_with(lambda: truth["rmap"], robust=True)(images, lights, mask, kwargs)
+        rows.append(("bound: generating Cook-Torrance map, robust", angular_errors(n[mask], gt),
+                     time.perf_counter() - t, None, note))
+
     print()
     print("| method | mean [°] | median [°] | p90 [°] | time [s] | warm [s] | px/s | notes |")
     print("|---|---|---|---|---|---|---|---|")
     for name, e, dt, warm, note in rows:
         best = warm if warm is not None else dt
-        print(f"| {name} | {e.mean():.2f} | {np.median(e):.2f} | {np.percentile(e, 90):.2f} | "
-              f"{dt:.2f} | {'—' if warm is None else f'{warm:.2f}'} | {npx / best:,.0f} | "
-              f"{note} |")
+        rate = f"{npx / best:,.0f}" if best > 0 else "—"
+        print(f"| {name} | {e.mean():.3f} | {np.median(e):.3f} | {np.percentile(e, 90):.3f} | "
+              f"{dt:.2f} | {'—' if warm is None else f'{warm:.2f}'} | {rate} | {note} |")
+    means = {name: float(e.mean()) for name, e, *_ in rows}
+    if "L1-IRLS" in means:
+        print(f"\nratios to L1-IRLS ({means['L1-IRLS']:.3f}°): " + ", ".join(
+            f"{name} {means[name] / means['L1-IRLS']:.2f}" for name in means
+            if name != "L1-IRLS"))
     if kwargs:
         print(f"\njaxps keyword arguments: {kwargs}")
 
