@@ -114,19 +114,18 @@ def _pixel_jacobian(x, u, build, lights, images, sw, imax_p, view=None):
 
 
 def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
+    """``evaluate(u, full=False)``: the inner [`jaxps.solve`][] at the parameters ``u``, then
+    the outer residuals and their implicit-function-theorem Jacobian (one jitted function).
+    The solve runs outside that jit, through its own compiled core (shared by every
+    evaluation, and cached across calls and processes by the compilation cache); only the
+    Jacobian is compiled here (measured, K = 50, 1000 pixels: the solve traced inside one
+    jit with the Jacobian compiled 1.6x longer)."""
     imax_given = imax_flat is not None
 
     @jax.jit
-    def _eval(u, clean, lights, imax_flat, views):
-        tree = packer.build(u)
-        res = solve(clean, lights, tree["rmap"], imax=imax_flat, mask=m,
-                    shadow_threshold=thr, views=views, **solve_kw)
-        st = res.status
-        active = _solved(st)
-        used = (clean.T > thr) if res.inliers is None else res.inliers.reshape(
-            res.inliers.shape[0], -1).T  # robust: the solver's inliers
+    def _outer(u, normals, s_px, active, used, clean, lights, imax_flat, views):
         sw = (used & active[:, None]).astype(clean.dtype)  # (N, K)
-        x = jax.lax.stop_gradient(_x_of(res.normals, res.imax, imax_given))
+        x = jax.lax.stop_gradient(_x_of(normals, s_px, imax_given))
 
         def build(uu):
             return packer.build(uu)["rmap"]
@@ -146,11 +145,16 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
         e = jnp.where(keep[:, None], e, 0.0)
         jt = jnp.where(keep[:, None, None], jt, 0.0)
         n_used = jnp.sum(sw * keep[:, None])
-        return e.ravel(), jt.reshape(-1, u.shape[0]), n_used, jnp.sum(keep), res
+        return e.ravel(), jt.reshape(-1, u.shape[0]), n_used, jnp.sum(keep)
 
     def evaluate(u, full=False):
-        e, jac, n_used, n_px, res = _eval(jnp.asarray(u, clean.dtype), clean, lights, imax_flat,
-                                          views)
+        u = jnp.asarray(u, clean.dtype)
+        res = solve(clean, lights, packer.build(u)["rmap"], imax=imax_flat, mask=m,
+                    shadow_threshold=thr, views=views, **solve_kw)
+        active = _solved(res.status)
+        used = (clean.T > thr) if res.inliers is None else res.inliers.T  # robust: inliers
+        e, jac, n_used, n_px = _outer(u, res.normals, res.imax, active, used, clean, lights,
+                                      imax_flat, views)
         if full:
             return np.asarray(e, float), np.asarray(jac, float), int(n_used), int(n_px), res
         return np.asarray(e, float), np.asarray(jac, float)
@@ -242,6 +246,11 @@ def joint(
         gauge = gauge or f"per-pixel I_max (eq. 16); user-fixed: {fixed}"
     packer = Packer(tree0, fixed=fixed_list, transforms=transforms)
     solve_kw = {"multistart": bool(inner_multistart), "robust": bool(robust)}
+    # The fit's pixels in one chunk of their own size (a power of two): the solver's default
+    # buckets start at 16 384 pixels, 16x the work of a 1000-pixel subsample.
+    n_fit = max(int(jnp.sum(m)), 1)
+    if n_fit < 65536:
+        solve_kw["chunk_size"] = 1 << (n_fit - 1).bit_length()
     if solve_max_steps is not None:
         solve_kw["max_steps"] = int(solve_max_steps)
     views_flat = None
