@@ -85,7 +85,7 @@ def dome(k: int, max_zenith_deg: float = 50.0) -> Float[Array, "k 3"]:
     DiLiGenT-like light dome (DiLiGenT: 96 lights, zenith up to about 50°).
 
     Fibonacci (golden-angle) spiral on the cap: light $j$ has
-    $\cos	heta_j = 1 - rac{j + 1/2}{k}(1 - \cos	heta_{\max})$ (equal cap area per light)
+    $\cos\theta_j = 1 - \frac{j + 1/2}{k}(1 - \cos\theta_{\max})$ (equal cap area per light)
     and azimuth $\phi_j = j \cdot 180°(3 - \sqrt 5)$.
     """
     if int(k) != k or k < 1:

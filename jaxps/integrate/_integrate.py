@@ -83,10 +83,11 @@ def integrate(
         - ``"auto"`` (default): ``"perspective"`` for a perspective camera; otherwise
           ``"masked"`` if a mask is given, else ``"dct"``.
 
-      ``"fft"``, ``"dct"`` and ``"masked"`` are orthographic: with a perspective camera they
-      raise (their heights would be distorted). With ``"fft"``/``"dct"`` and a mask, the
-      gradients outside the mask (and non-finite ones) are set to 0 and the gauge is a zero
-      mean over the mask.
+        ``"fft"``, ``"dct"`` and ``"masked"`` are orthographic: with a perspective camera they
+        raise (their heights would be distorted). With ``"fft"``/``"dct"`` and a mask, the
+        gradients outside the mask (and non-finite ones) are set to 0 and the gauge is a zero
+        mean over the mask.
+
     - `weights`: per-pixel confidence, ``"masked"`` and ``"perspective"`` only.
     - `dx`, `dy`: pixel spacing without a camera (default 1); with a `camera` leave them at 1
       (an orthographic camera carries its own, `Camera.orthographic(dx, dy)`). `min_nz`:

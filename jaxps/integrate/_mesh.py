@@ -108,7 +108,7 @@ def write_mesh(
     r"""Write a depth map as a triangle mesh; the format follows the suffix (``.ply``/``.obj``).
 
     One vertex per valid pixel (inside ``mask`` and with finite depth), at
-    $x = (c - (W-1)/2)\,\Delta x$, $y = ((H-1)/2 - r)\,\Delta y$, $z = $ depth — the SPEC §1
+    $x = (c - (W-1)/2)\,\Delta x$, $y = ((H-1)/2 - r)\,\Delta y$, $z$ = depth — the SPEC §1
     frame (x right, y up, z towards the camera), so the mesh is seen as in the image when
     viewed from $+z$. Faces only join valid pixels: two triangles per 2×2 block of valid
     pixels, one where a single corner is missing; all are counter-clockwise seen from the

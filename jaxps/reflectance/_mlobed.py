@@ -155,7 +155,7 @@ class MLobedMap(AbstractMLobedMap):
 
 class Lambertian(AbstractMLobedMap):
     r"""Lambertian map $R = \rho\, i^\top n$ for $i^\top n > 0$, else 0: the one-lobe member
-    (m = 2, $p = i$, $\Phi = $ identity, $b = 0$)."""
+    (m = 2, $p = i$, $\Phi$ = identity, $b = 0$)."""
 
     WIDE_VECTOR_SAFE: ClassVar[bool] = True
 

@@ -34,7 +34,7 @@ lights at zenith 25°, azimuths 0, ±120° is **not** unique ($J \in [-0.046, 1.
 azimuth 0 the normal of zenith 50° pairs with zenith 20.8403°, $\beta = 2.67487$. The
 normalized equation for that rig is unique for every swept $\phi \in [5°, 175°]$, while the
 theorems' reach is $\phi > 61.613°$ ((30), equal to the exact Lemma 5.3 cone test) and the
-paper claims $\phi \ge 60°$: see [`jaxps.uniqueness._normalized`][]. The optimiser turns the
+paper claims $\phi \ge 60°$: see [`jaxps.uniqueness._normalized`]. The optimiser turns the
 25° rig into three lights at zenith ≈ 42.6° (azimuths 0, ±120°), certified unique.
 """
 

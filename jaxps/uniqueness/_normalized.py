@@ -136,11 +136,10 @@ def lemma53_cone(
     the null space of $H_1$ minus 0 (the proof of Theorem 5.1). ``box`` bounds the chart
     $x = (a, b, 1)$; ``tol`` is the relative tolerance of the degenerate cases below.
 
-    Besides the LP over $x_z = 1$, a row $l$ also holds when $p_{l1}^	op x =
-    p_{l,m-1}^	op x = 0$, i.e. $x$ horizontal and normal to the principal plane of light $l$;
+    Besides the LP over $x_z = 1$, a row $l$ also holds when $p_{l1}^\top x =
+    p_{l,m-1}^\top x = 0$, i.e. $x$ horizontal and normal to the principal plane of light $l$;
     that $x$ serves every row iff all principal directions have parallel horizontal parts
-    (all lights in one vertical plane, e.g. the mirror-symmetric rig): then $C 
-e \emptyset$.
+    (all lights in one vertical plane, e.g. the mirror-symmetric rig): then $C \ne \emptyset$.
     Both degenerate tests are decided with relative tolerance ``tol``, conservatively
     (near-degenerate counts as not empty).
 

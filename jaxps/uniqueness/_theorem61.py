@@ -176,7 +176,7 @@ def theorem61(
     - ``azimuth`` (radians), ``n1``: restrict the witness search to the vertical plane of that
       azimuth and/or fix the first normal (see [`jaxps.uniqueness.find_witness`][]).
     - ``min_separation_deg``, ``n_starts``, ``seed``: search settings.
-    - ``sigma_tol``: for $K > 3$, the local condition is $\min_A s > $ ``sigma_tol``.
+    - ``sigma_tol``: for $K > 3$, the local condition is $\min_A s >$ ``sigma_tol``.
     - ``view``: the unit view vector of the pixel analysed (a perspective camera's
       `jaxps.Camera.view_vectors` at that pixel); default $(0, 0, 1)$. The analysis then
       runs on the rig rotated into the view's frame
