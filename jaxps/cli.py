@@ -3,6 +3,7 @@ r"""The ``jaxps`` command line: ``demo``, ``solve`` and ``uniqueness``.
 ```sh
 jaxps demo                                        # the paper's sphere, Lambertian vs eq. (12)
 jaxps solve DATA/ballPNG --map tagare-eq12 --out results/ball
+srun -N 4 jaxps solve DATA/ballPNG --map tagare-eq12 --out results/ball --distributed
 jaxps uniqueness --map tagare-eq12 --zenith 25 --azimuths 0 120 -120 --plot J.png
 ```
 
@@ -15,6 +16,8 @@ are written all-or-nothing (`jaxps.io.OutputDir`): a failed run leaves no output
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import sys
 import time
 import traceback
@@ -260,7 +263,7 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
     return res.rmap, res.fit
 
 
-def _cmd_solve(args) -> int:
+def _cmd_solve(args, job: bool = False) -> int:
     import numpy as np
 
     from . import Status
@@ -277,10 +280,11 @@ def _cmd_solve(args) -> int:
         raise UsageError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     rmap = None if args.map == "auto" else _map_from_name(args.map)
     robust = args.robust == "on" or (args.robust == "auto" and args.map == "auto")
-    # before the long part; never into (or above) what this run reads
-    check_output(args.out, args.force, inputs=(args.data, args.lights, args.mask))
-
-    images, lights, mask, gt, layout, camera = _load_folder(args)
+    with _job_step(job):  # in a job: a failure here on any process ends them all
+        # before the long part; never into (or above) what this run reads
+        if not job or _is_main():  # in a job, process 0 writes
+            check_output(args.out, args.force, inputs=(args.data, args.lights, args.mask))
+        images, lights, mask, gt, layout, camera = _load_folder(args)
     perspective = camera is not None and camera.is_perspective
     if perspective and args.integrate in ("fft", "dct", "masked"):
         raise UsageError(f"--integrate {args.integrate} is orthographic but the data has a "
@@ -306,10 +310,12 @@ def _cmd_solve(args) -> int:
     try:
         res = ps_solve(grey, lights, rmap, imax=args.imax, mask=mask, progress=bar,
                        chunk_size=args.chunk_size, robust=robust,
-                       camera=camera if perspective else None)
+                       camera=camera if perspective else None, distributed=job)
     except ValueError as e:  # lights/images the solver cannot use (coplanar, K < 3, ...)
         raise DataError(args.data, f"cannot solve: {e}", "check the lights and the images") \
             from None
+    if job and not _is_main():
+        return EXIT_OK  # process 0 integrates and writes the whole result
     status = np.asarray(res.status)
     normals = np.asarray(res.normals, dtype=np.float32)
     solved = np.linalg.norm(normals, axis=-1) > 0
@@ -388,6 +394,69 @@ def _cmd_solve(args) -> int:
     print(f"wrote {args.out}/ ({', '.join(summary['files'])}) in "
           f"{time.perf_counter() - t_start:.1f} s")
     return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# jaxps solve as one process of a jax.distributed job (jaxps.distributed)
+
+
+class JobError(Exception):
+    """Another process of the job failed: this one exits with that process's exit code."""
+
+    def __init__(self, msg: str, code: int):
+        super().__init__(msg)
+        self.code = code
+
+
+def _is_main() -> bool:
+    from .distributed import is_main
+
+    return is_main()
+
+
+def _cmd_solve_job(args) -> int:
+    """``jaxps solve``, joining a job first when asked (``--distributed``, ``--coordinator``,
+    ``--num-processes``, ``--process-id``); processes other than 0 print nothing on stdout."""
+    job = args.distributed or any(v is not None for v in (
+        args.coordinator, args.num_processes, args.process_id))
+    if not job:
+        return _cmd_solve(args)
+    from .distributed import initialize
+
+    try:
+        index, count = initialize(args.coordinator, args.num_processes, args.process_id)
+    except Exception as e:  # noqa: BLE001 - any failure to join is the arguments' or the network's
+        raise UsageError(f"cannot join the distributed job: {e} (outside SLURM / Open MPI "
+                         "give --coordinator HOST:PORT --num-processes N --process-id I)") \
+            from None
+    if index == 0:
+        print(f"jaxps solve: process 0 of a job of {count}")
+        return _cmd_solve(args, job=True)
+    args.quiet = True
+    with contextlib.redirect_stdout(io.StringIO()):
+        return _cmd_solve(args, job=True)
+
+
+@contextlib.contextmanager
+def _job_step(job: bool):
+    """In a job, every process learns at the end of the block whether all the others got
+    through it (one all-gather of exit codes), so that a failure on one (a missing file on
+    its node, an output process 0 may not write) ends every process with its exit code
+    instead of leaving the others waiting for it. Outside a job: nothing."""
+    if not job:
+        yield
+        return
+    from .distributed import first_failure
+
+    try:
+        yield
+    except Exception as e:
+        first_failure(_exit_code(e)[0])
+        raise
+    failed = first_failure(EXIT_OK)
+    if failed is not None:
+        raise JobError(f"process {failed[0]} of the job failed (its message is in its "
+                       "output); nothing was solved", failed[1])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -595,7 +664,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true",
                    help="replace OUT if it is an earlier jaxps output")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    s.set_defaults(func=_cmd_solve)
+    j = s.add_argument_group(
+        "distributed", "run as one process of a jax.distributed job solving the image "
+        "together (every process reads DATA; process 0 writes OUT; see jaxps.distributed)")
+    j.add_argument("--distributed", action="store_true",
+                   help="join a job whose size and ranks come from the scheduler (SLURM, "
+                        "Open MPI); implied by the options below")
+    j.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="process 0's address and a free port; if not given: "
+                        "$JAX_COORDINATOR_ADDRESS, or the scheduler's")
+    j.add_argument("--num-processes", type=int, default=None, metavar="N",
+                   help="processes in the job")
+    j.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process, 0 .. N-1")
+    s.set_defaults(func=_cmd_solve_job)
 
     u = sub.add_parser(
         "uniqueness", parents=[common], formatter_class=_Formatter, epilog=_EPILOG,
@@ -647,8 +729,6 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # --help, --version (0) or a usage error (2)
         return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
     debug = getattr(args, "debug", False)
-    from .io import DataError, OutputRefusedError
-
     if not getattr(args, "no_cache", False):
         _enable_cache(getattr(args, "cache_dir", None))
 
@@ -659,23 +739,29 @@ def main(argv: list[str] | None = None) -> int:
             raise
         if debug:
             traceback.print_exception(e)
-        msg = str(e)
-        if isinstance(e, OutputExistsError | OutputRefusedError):
-            code = EXIT_OUTPUT_EXISTS
-        elif isinstance(e, DataError):
-            code = EXIT_DATA
-        elif isinstance(e, UsageError):
-            code = EXIT_USAGE
-        elif isinstance(e, KeyboardInterrupt):
-            msg = "interrupted"
-            code = EXIT_INTERRUPTED
-        elif isinstance(e, Exception):
-            msg = f"unexpected {type(e).__name__}: {e} (run with --debug for the traceback)"
-            code = EXIT_UNEXPECTED
-        else:
+        if not isinstance(e, Exception | KeyboardInterrupt):
             raise
+        code, msg = _exit_code(e)
         _err(msg)
     return code
+
+
+def _exit_code(e: BaseException) -> tuple[int, str]:
+    """The exit code (`EXIT_CODES`) and the one-line message for an exception."""
+    from .io import DataError, OutputRefusedError
+
+    if isinstance(e, OutputExistsError | OutputRefusedError):
+        return EXIT_OUTPUT_EXISTS, str(e)
+    if isinstance(e, DataError):
+        return EXIT_DATA, str(e)
+    if isinstance(e, UsageError):
+        return EXIT_USAGE, str(e)
+    if isinstance(e, JobError):
+        return e.code, str(e)
+    if isinstance(e, KeyboardInterrupt):
+        return EXIT_INTERRUPTED, "interrupted"
+    return EXIT_UNEXPECTED, (f"unexpected {type(e).__name__}: {e} (run with --debug for the "
+                             "traceback)")
 
 
 if __name__ == "__main__":  # pragma: no cover

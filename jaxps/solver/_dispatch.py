@@ -12,6 +12,10 @@ written into preallocated arrays in place (buffer donation).
 turns on JAX's persistent compilation cache, so a later process loads the compiled solver
 from disk instead of compiling it again (the ``jaxps`` command line does this by default).
 
+**Over the processes of a job** (``distributed=True``, `jaxps.distributed`): the same chunks,
+each process solving a contiguous run of them, the image's statistics computed whole on
+every process, the outputs all-gathered at the end ([`jaxps.solver._multihost`]).
+
 **Under a transformation** (``jit``, ``grad``, ``vmap`` of ``solve``) all pixels are solved
 in one traced call (no host gathering), with the implicit-function-theorem gradients.
 """
@@ -29,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _xla
+from . import _multihost
 from ._core import solve_core
 from ._noise import image_noise
 from ._observations import SHADOW_FRACTION, auto_saturation, image_peak, observations
@@ -191,11 +196,28 @@ def _empty_outputs(shape, dtype, n_lights=0):
     return outs
 
 
+def _pixel_sharding(devices, distributed):
+    """``(sharding, n_devices)`` of a chunk's pixel axis over ``devices`` (``None``: no
+    sharding; ``"all"``: every device, in a job (``distributed``) this process's own, as the
+    job shares out chunks, not devices)."""
+    if devices is None:
+        return None, 1
+    if devices == "all":
+        devices = jax.local_devices() if distributed else jax.devices()
+    devs = list(devices)
+    if len(devs) == 1:
+        return None, 1
+    mesh = jax.sharding.Mesh(np.asarray(devs), ("px",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("px")), len(devs)
+
+
 def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_iter,
                   refine_steps, opts, min_lights, shape, backend, chunk_size, progress,
-                  devices, dtype, views=None) -> SolveResult:
+                  devices, dtype, views=None, distributed=False) -> SolveResult:
     """Concrete inputs: the pixels in ``mask`` in chunks of `bucket_size` (host gathers,
-    one compiled function, outputs written in place).
+    one compiled function, outputs written in place); with ``distributed``, this process's
+    run of the chunks, then the outputs of all processes gathered
+    ([`jaxps.solver._multihost`]).
 
     ``images``: ``(K, N)`` NumPy array (any dtype; converted per chunk to ``dtype``);
     ``mask``: ``(N,)`` bool NumPy array or ``None``; ``imax``: ``(N,)`` or ``None``;
@@ -214,24 +236,26 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
     noise = jnp.asarray(min(noise, float(jnp.finfo(dtype).max)), dtype)
     idx = None if mask is None else np.flatnonzero(mask)
     n_solve = npx if idx is None else idx.size
+    sharding, n_dev = _pixel_sharding(devices, distributed)
+    size = bucket_size(n_solve, int(chunk_size))
+    size = -(-size // n_dev) * n_dev
+    n_proc = jax.process_count() if distributed else 1
+    if n_proc > 1:  # before anything is solved: what every process must agree on
+        _multihost.check_same(np.concatenate([
+            [k, npx, n_solve, size, float(thr), float(sat), float(noise)],
+            np.asarray(lights, np.float64).ravel()]))
     outs = _empty_outputs(tuple(shape), jnp.dtype(dtype), k if opts.robust else 0)
     if n_solve == 0:
         return assemble(outs, shape, backend, imax is not None)
-    sharding, n_dev = None, 1
-    if devices is not None:
-        devs = jax.devices() if devices == "all" else list(devices)
-        n_dev = len(devs)
-        if n_dev > 1:
-            mesh = jax.sharding.Mesh(np.asarray(devs), ("px",))
-            sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("px"))
-    size = bucket_size(n_solve, int(chunk_size))
-    size = -(-size // n_dev) * n_dev
     fn = _compiled_chunk(rmap, dtype)
     lights = jnp.asarray(lights, dtype)
     # The start's table depends on the map and the lights only: built once per solve.
     table = jnp.asarray(host_table(rmap, lights, dtype)) if uses_table(rmap, opts.init) else None
     n_chunks = math.ceil(n_solve / size)
-    for c in range(n_chunks):
+    me = jax.process_index() if n_proc > 1 else 0
+    shares = [_multihost.share(n_chunks, p, n_proc) for p in range(n_proc)]
+    first, last = shares[me]
+    for c in range(first, last):
         lo, hi = c * size, min((c + 1) * size, n_solve)
         sel = np.arange(lo, hi) if idx is None else idx[lo:hi]
         m = hi - lo
@@ -260,9 +284,13 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
         pos = np.full(size, npx, np.int64)
         pos[:m] = sel
         outs = _put(outs, jnp.asarray(pos), res, m)
-        if progress is not None:
+        if progress is not None:  # in a job: of this process's share
             jax.block_until_ready(outs["status"])  # report work done, not dispatched
-            progress(hi, n_solve)
+            progress(hi - first * size, min(last * size, n_solve) - first * size)
+    if n_proc > 1:
+        bounds = [(a * size, min(b * size, n_solve)) for a, b in shares]
+        outs = {name: jnp.asarray(v) for name, v in
+                _multihost.gather(outs, npx, idx, n_solve, bounds, me).items()}
     # Not jitted: the outputs already have the image's shape, and a compiled call copied
     # several of them (5000², K = 8: +0.5 GB), donated or not.
     return assemble(outs, tuple(shape), backend, imax is not None)

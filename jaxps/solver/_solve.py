@@ -87,6 +87,7 @@ def solve(
     refine_steps: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     devices: list | str | None = None,
+    distributed: bool = False,
     camera: Camera | None = None,
     views: Float[ArrayLike, "*S 3"] | None = None,
 ) -> SolveResult:
@@ -156,9 +157,15 @@ def solve(
     - ``progress``: optional ``progress(done, total)`` callback after each chunk.
     - ``devices``: ``None`` (default device), ``"all"`` or a list of JAX devices: each
       chunk's pixel axis is sharded over them (e.g. CPU devices made with
-      ``XLA_FLAGS=--xla_force_host_platform_device_count=2``; for several hosts initialise
-      ``jax.distributed`` first and pass ``"all"`` — each process must then call ``solve``
-      on the same global arrays).
+      ``XLA_FLAGS=--xla_force_host_platform_device_count=2``). With ``distributed``,
+      ``"all"`` is this process's devices.
+    - ``distributed``: solve one image with all the processes of a ``jax.distributed`` job
+      ([`jaxps.distributed`][]: `jaxps.distributed.initialize` first). Every process calls
+      ``solve`` with the same arguments (the whole image), solves a contiguous run of the
+      chunks and returns the **whole** result, the same bits as one process solving it
+      alone with the same ``chunk_size`` ([`jaxps.solver._multihost`]); an image of fewer
+      chunks than processes leaves some processes idle (lower ``chunk_size``). In a single
+      process: an ordinary solve.
 
     - ``views``: instead of ``camera``, the per-pixel unit view vectors ``(*S, 3)``
       directly (e.g. ``camera.view_vectors((H, W))[rows, cols]`` for a subsample of
@@ -192,6 +199,8 @@ def solve(
     if refine_steps is not None:
         refine_steps = valid.integer("refine_steps", refine_steps, 0)
     devices = valid.check_devices(devices)
+    if not isinstance(distributed, bool):
+        raise ValueError(f"solve: distributed must be True or False, got {distributed!r}")
     if not isinstance(rmap, AbstractReflectanceMap):
         raise TypeError(
             f"solve: rmap must be a jaxps reflectance map, got {type(rmap).__name__}; "
@@ -227,6 +236,9 @@ def solve(
     as_int32 = jnp.int32 if traced else _int32_scalar
     n_iter, n_refine = as_int32(int(max_steps)), as_int32(int(refine_steps))
     k = lights.shape[0]
+    if traced and distributed:
+        raise ValueError("solve: distributed=True needs concrete inputs (not under jit, grad "
+                         "or vmap): each process solves its chunks of the image")
     if traced:
         images_kn = jnp.asarray(images).reshape(k, -1)
         mask_arr = jnp.ones(images_kn.shape[1], bool) if mask_flat is None else mask_flat
@@ -238,7 +250,7 @@ def solve(
         rmap, lights, host, None if mask_flat is None else np.asarray(mask_flat),
         None if imax_flat is None else np.asarray(imax_flat), thr, sat, n_iter, n_refine, opts,
         int(min_lights), shape, backend, chunk_size, progress, devices, dtype,
-        None if views is None else np.asarray(views),
+        None if views is None else np.asarray(views), distributed,
     )
 
 
