@@ -7,10 +7,13 @@ run of chunks $[\lfloor pC/P \rfloor, \lfloor (p+1)C/P \rfloor)$ of the $C$ chun
 chunk, not the pixel, is the unit of work because the chunk is where the solver's
 statistics over pixels live: the fit-based noise level and the reference scale of the
 goodness-of-fit test (`jaxps.solver._noise.poor_fit`), the typical cost that picks the
-pixels for a second start (`jaxps.solver._multistart`) and the compaction of the
-stragglers are all computed over the pixels of one chunk. A chunk solved by another
-process is solved with the same pixels, the same inputs and the same compiled function, so
-it gives the same bits.
+pixels for a second start (`jaxps.solver._multistart`), the end of the first LM pass (once
+at most a quarter of the chunk iterates) and the compaction of the stragglers are all
+computed over the pixels of one chunk (measured: solving half of a 48² sphere's mask alone
+changed 6 of its 832 normals). A chunk solved by another process is solved with the same
+pixels, the same inputs and the same compiled function, so it gives the same bits (on nodes
+of one CPU type: XLA:CPU compiles for the host's vector instructions, so a node of another
+type may differ in the last bits, as one process on it would).
 
 **What every process computes whole.** The statistics of the image — the peak and the
 default shadow threshold, the ``"auto"`` saturation plateau and Immerkær's noise estimate
