@@ -106,6 +106,8 @@ nav:
       - Lights, geometry, rendering: api/rendering.md
       - Camera: api/camera.md
       - Solver and results: api/solver.md
+      - Colour, one map per channel: api/colour.md
+      - Several processes: api/distributed.md
       - Uniqueness: api/uniqueness.md
       - Integration to depth: api/integrate.md
       - Fitting maps and lights: api/fit.md

@@ -13,6 +13,7 @@ from ._render import cast_shadows as cast_shadows
 from ._render import render as render
 from .camera import Camera as Camera
 from . import distributed as distributed
+from . import colour as colour
 from . import fit as fit
 from . import integrate as integrate
 from . import io as io

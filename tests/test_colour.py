@@ -1,0 +1,126 @@
+"""One map per colour channel, one normal per pixel (`jaxps.colour.solve_channels`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import jaxps
+import jaxps.reflectance as rf
+from jaxps import Status
+from jaxps.colour import solve_channels
+
+#: Diffuse weights per channel under a white highlight (a dielectric: rho_norm coloured,
+#: rho_fsc the same in every channel).
+DIFFUSE = (0.5, 0.3, 0.12)
+
+
+@pytest.fixture(scope="module")
+def colour_scene():
+    s = jaxps.surfaces.sphere(24)
+    lights = np.asarray(jaxps.lights.ring(8, 40.0))
+    maps = [rf.tagare_eq12(rho_norm=d) for d in DIFFUSE]
+    imax = 0.8
+    images = np.stack([np.asarray(jaxps.render(s.normals, lights, m, imax=imax, mask=s.mask))
+                       for m in maps], axis=-1)  # (K, H, W, 3)
+    return s, lights, maps, images
+
+
+def _errors(normals, truth, where):
+    err = np.asarray(jaxps.geometry.angular_error_deg(np.asarray(normals), truth))
+    return err[where]
+
+
+def test_per_channel_maps_recover_the_normals(colour_scene):
+    s, lights, maps, images = colour_scene
+    res = solve_channels(images, lights, maps, mask=s.mask)
+    assert res.normals.shape == s.normals.shape and res.imax.shape == s.mask.shape + (3,)
+    ok = res.ok & s.mask
+    assert ok.sum() >= 0.95 * s.mask.sum()
+    assert np.max(_errors(res.normals, s.normals, ok)) < 0.01
+    # Every channel's I_max is the render's (the maps carry the colour).
+    np.testing.assert_allclose(res.imax[ok], 0.8, rtol=1e-3)
+    # The grey recipe with one map cannot explain the three channels: its normals are off
+    # (the blend of the channels is not any one channel's map).
+    grey = jaxps.solve(jaxps.io.to_grey(images), lights, maps[0], mask=s.mask)
+    grey_err = _errors(grey.normals, s.normals, s.mask & (np.linalg.norm(
+        np.asarray(grey.normals), axis=-1) > 0))
+    assert np.mean(grey_err) > 20 * np.mean(_errors(res.normals, s.normals, ok))
+    assert res.summary().get("CONVERGED", 0) == int(res.ok.sum())
+
+
+def test_a_single_map_is_used_for_every_channel(colour_scene):
+    s, lights, maps, images = colour_scene
+    same = np.repeat(images[..., :1], 3, axis=-1)
+    res = solve_channels(same, lights, maps[0], mask=s.mask)
+    ok = res.ok & s.mask
+    assert ok.sum() >= 0.95 * s.mask.sum()
+    assert np.max(_errors(res.normals, s.normals, ok)) < 0.01
+    assert np.nanmax(res.channel_angle_deg[ok]) < 1e-3
+
+
+def _fake(normals, std, status, imax=1.0):
+    n = np.asarray(normals, np.float32)
+    shape = n.shape[:-1]
+    status = np.broadcast_to(np.asarray(status, np.int8), shape)
+    return jaxps.SolveResult(
+        normals=n, imax=np.full(shape, imax, np.float32), ok=status == int(Status.CONVERGED),
+        status=status, residual=np.zeros(shape, np.float32), n_used=np.full(shape, 8),
+        iterations=np.ones(shape, np.int32),
+        normal_std_deg=np.broadcast_to(np.asarray(std, np.float32), shape),
+        imax_std=np.zeros(shape, np.float32), identifiability=np.ones(shape, np.float32),
+        restarted=np.zeros(shape, bool))
+
+
+def _tilted(deg):
+    t = np.radians(deg)
+    return np.array([np.sin(t), 0.0, np.cos(t)])
+
+
+def test_combination_rule(monkeypatch):
+    """Inverse-variance weights; disagreeing ok channels make POOR_FIT; no ok channel: the
+    brightest channel's status and normal."""
+    import jaxps.colour as colour
+
+    pixels = {  # per channel: (normal, std_deg, status, imax) of 4 pixels
+        0: [(_tilted(10.0), 0.1, 0, 1.0), (_tilted(10.0), 0.1, 0, 1.0),
+            (_tilted(10.0), 0.1, 8, 1.0), (_tilted(10.0), 0.1, 8, 0.2)],
+        1: [(_tilted(10.1), 0.2, 0, 1.0), (_tilted(12.0), 0.1, 0, 1.0),
+            (_tilted(30.0), 0.1, 8, 2.0), (_tilted(30.0), 0.1, 1, 2.0)],
+    }
+    results = []
+    for c in (0, 1):
+        rows = pixels[c]
+        results.append(_fake(np.stack([r[0] for r in rows]), [r[1] for r in rows],
+                             [r[2] for r in rows], imax=1.0))
+        results[-1] = results[-1].__class__(**{**{f: getattr(results[-1], f) for f in (
+            "normals", "ok", "status", "residual", "n_used", "iterations", "normal_std_deg",
+            "imax_std", "identifiability", "restarted")},
+            "imax": np.array([r[3] for r in rows], np.float32)})
+    it = iter(results)
+    monkeypatch.setattr(colour, "solve", lambda *a, **k: next(it))
+    res = solve_channels(np.ones((3, 4, 2), np.float32), np.eye(3), rf.Lambertian())
+    # pixel 0: weights 1/0.1² : 1/0.2² = 4 : 1 -> 10.02°, agreeing: ok
+    zen = np.degrees(np.arctan2(res.normals[:, 0], res.normals[:, 2]))
+    assert res.status[0] == Status.CONVERGED and abs(zen[0] - 10.02) < 1e-3
+    assert abs(res.normal_std_deg[0] - 1 / np.sqrt(100 + 25)) < 1e-5
+    # pixel 1: two ok channels 2° apart with std 0.1°: POOR_FIT, normal the weighted mean
+    assert res.status[1] == Status.POOR_FIT and abs(zen[1] - 11.0) < 1e-3
+    # pixels 2, 3: no ok channel: the brightest channel (1) decides
+    assert res.status[2] == Status.POOR_FIT and abs(zen[2] - 30.0) < 1e-3
+    assert res.status[3] == Status.MAX_STEPS and abs(zen[3] - 30.0) < 1e-3
+    np.testing.assert_allclose(res.imax[3], [0.2, 2.0])
+
+
+@pytest.mark.parametrize("images, maps, match", [
+    (np.ones((3, 4)), rf.Lambertian(), "channels last"),
+    (np.ones((3, 4, 4, 3)), [rf.Lambertian()] * 2, "2 maps for 3 channels"),
+])
+def test_bad_input(images, maps, match):
+    with pytest.raises(ValueError, match=match):
+        solve_channels(images, np.eye(3), maps)
+
+
+def test_bad_option():
+    with pytest.raises(ValueError, match="agree_sigmas must be a positive"):
+        solve_channels(np.ones((3, 4, 3)), np.eye(3), rf.Lambertian(), agree_sigmas=0)
