@@ -15,6 +15,7 @@ are written all-or-nothing (`jaxps.io.OutputDir`): a failed run leaves no output
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import traceback
@@ -90,46 +91,65 @@ def _check_output_file(path, force: bool) -> Path:
 
 
 class ProgressBar:
-    """A text progress bar on a stream for the solver's ``progress(done, total)`` callback.
+    """A progress bar on a stream (stderr by default) for the solver's ``progress(done,
+    total)`` callback, drawn by tqdm.
 
-    On a terminal it redraws one line (``\\r``); otherwise (a log file, a pipe) it prints a
-    line per update. Disabled, it does nothing.
+    On a terminal tqdm redraws one line (at most every 0.1 s, and once at the end); anywhere
+    else (a CI log, a pipe, a file) it prints one plain ASCII line per update, in the same
+    format, with no carriage returns. Disabled, it does nothing.
     """
+
+    FORMAT = "{desc}: {percentage:5.1f}% |{bar}| {n_fmt}/{total_fmt} px [{elapsed}<{remaining}]" \
+        "{postfix}"
 
     def __init__(self, label: str = "solving", *, stream=None, enabled: bool = True,
                  width: int = 30):
         self.label = label
         self.stream = sys.stderr if stream is None else stream
         self.enabled = enabled
-        self.width = width
+        self.width = width  # of the bar in log lines; on a terminal tqdm fits the window
         self.start = time.perf_counter()
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.last = ""
+        self._bar = None  # the tqdm bar, on a terminal
 
     def begin(self, total: int) -> None:
         if self.enabled:
-            self._draw(0, total, note=" (compiling)")
+            self._show(0, total, "compiling")
 
     def __call__(self, done: int, total: int) -> None:
         if self.enabled:
-            self._draw(done, total)
+            self._show(done, total, "")
 
-    def _draw(self, done: int, total: int, note: str = "") -> None:
-        frac = done / total if total else 1.0
-        fill = int(round(frac * self.width))
-        el = time.perf_counter() - self.start
-        eta = f", ~{el * (1 - frac) / frac:.0f} s left" if 0 < frac < 1 else ""
-        bar = "#" * fill + "." * (self.width - fill)
-        line = (f"{self.label}: [{bar}] {100 * frac:5.1f}% {done}/{total} px, "
-                f"{el:.1f} s{eta}{note}")
-        if self.tty:
-            pad = " " * max(0, len(self.last) - len(line))
-            end = "\n" if done >= total and total else ""
-            self.stream.write("\r" + line + pad + end)
-        else:
+    def _columns(self) -> int:
+        """The terminal's width; 0 where it reports none (a pseudo-terminal of size 0x0, as
+        ``script`` or ``docker run -t`` may give), where tqdm would draw nothing at all (its
+        bars below the screen's last row are hidden, and that is row 0)."""
+        try:
+            return os.get_terminal_size(self.stream.fileno()).columns
+        except (AttributeError, OSError, ValueError):  # no fileno, not a terminal, closed
+            return 0
+
+    def _show(self, done: int, total: int, note: str) -> None:
+        from tqdm import tqdm
+
+        if not self.tty:
+            line = tqdm.format_meter(
+                done, total, time.perf_counter() - self.start, prefix=self.label, ascii=True,
+                bar_format=self.FORMAT.replace("{bar}", f"{{bar:{self.width}}}"),
+                postfix=note or None,
+            )
             self.stream.write(line + "\n")
-        self.stream.flush()
-        self.last = line
+            self.stream.flush()
+            return
+        if self._bar is None:
+            self._bar = tqdm(total=total, desc=self.label, file=self.stream,
+                             bar_format=self.FORMAT, postfix=note or None, leave=True,
+                             **({} if self._columns() else {"ncols": 80, "nrows": 24}))
+        self._bar.set_postfix_str(note, refresh=False)
+        self._bar.update(done - self._bar.n)
+        if total and done >= total:
+            self._bar.close()
+            self._bar = None
 
 
 def _map_from_name(name: str):

@@ -295,7 +295,7 @@ def _bad_light_row(d: Path):
 
 
 def _small_mask(d: Path):
-    from jaxps.io._png import encode_png
+    from jaxps.io._writers import encode_png
 
     (d / "mask.png").write_bytes(encode_png(np.full((8, 8), 255, np.uint8)))
 
@@ -345,7 +345,7 @@ def test_plain_image_folder_colour(tmp_path, capsys, scene):
     for k, img in enumerate(grey):
         np.save(d / f"img{k + 1}.npy", (img[..., None] * rgb_albedo).astype(np.float32))
     (d / "lights.json").write_text(json.dumps({"directions": lights.tolist()}))
-    from jaxps.io._png import encode_png
+    from jaxps.io._writers import encode_png
 
     (d / "mask.png").write_bytes(encode_png(mask.astype(np.uint8) * 255))
     out = tmp_path / "out"
@@ -447,6 +447,7 @@ def test_progress_bar_log_and_tty():
     bar(100, 100)
     lines = log.getvalue().splitlines()
     assert len(lines) == 3 and "50.0%" in lines[1] and "100/100 px" in lines[2]
+    assert "\r" not in log.getvalue() and "compiling" in lines[0]  # CI logs: plain lines
 
     class Tty(io.StringIO):
         def isatty(self):
@@ -457,6 +458,8 @@ def test_progress_bar_log_and_tty():
     bar(10, 100)
     bar(100, 100)
     assert tty.getvalue().count("\r") == 2 and tty.getvalue().endswith("\n")
+    # drawn although this "terminal" reports no size (tqdm alone would draw nothing)
+    assert "100.0%" in tty.getvalue().rsplit("\r", 1)[-1]
     quiet = io.StringIO()
     off = cli.ProgressBar(stream=quiet, enabled=False)
     off.begin(5)

@@ -1,4 +1,4 @@
-"""Tests of jaxps.io: loaders, the PNG codec, the DiLiGenT layout, linearisation, writers."""
+"""Tests of jaxps.io: loaders, PNG exactness, the DiLiGenT layout, linearisation, writers."""
 
 from __future__ import annotations
 
@@ -6,15 +6,18 @@ import io
 import json
 import os
 import struct
+import sys
 import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
+from png_writer import write_png
 
 import jaxps.io as jio
 from jaxps.io import DataError
-from jaxps.io._png import decode_png, encode_png
+from jaxps.io._images import decode_png
+from jaxps.io._writers import encode_png
 
 # ----------------------------------------------------------------------------------- helpers
 
@@ -64,36 +67,72 @@ def _render(normals, mask, lights, albedo_rgb, intensities):
     return shading[..., None] * albedo_rgb * intensities[:, None, None, :]
 
 
-def _patch_ihdr(data: bytes, *, interlace: int) -> bytes:
-    body = bytearray(data[16:29])
-    body[12] = interlace
-    crc = struct.pack(">I", zlib.crc32(b"IHDR" + bytes(body)) & 0xFFFFFFFF)
-    return data[:16] + bytes(body) + crc + data[33:]
-
-
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
 
 
-# ------------------------------------------------------------------------------ PNG codec
+# ------------------------------------------------------------------------------ PNG
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("channels", [1, 2, 3, 4])
-@pytest.mark.parametrize("filt", [0, 1, 2, 3, 4, [0, 1, 2, 3, 4], [4, 3]])
-def test_png_codec_round_trip_all_filters(rng, dtype, channels, filt):
-    a = rng.integers(0, np.iinfo(dtype).max + 1, size=(7, 9, channels)).astype(dtype)
+@pytest.mark.parametrize("filters", [0, 1, 2, 3, 4, [0, 1, 2, 3, 4]])
+@pytest.mark.parametrize("interlace", [False, True], ids=["plain", "adam7"])
+def test_png_from_another_writer_decodes_exactly(rng, dtype, channels, filters, interlace):
+    """Every colour type, bit depth, row filter and Adam7, written by tests/png_writer.py."""
+    a = rng.integers(0, np.iinfo(dtype).max + 1, size=(13, 11, channels)).astype(dtype)
     if channels == 1:
         a = a[..., 0]
-    data = encode_png(a, filter_type=filt)
-    out = decode_png(data)
+    out = decode_png(write_png(a, filters=filters, interlace=interlace))
     assert out.dtype == dtype
     np.testing.assert_array_equal(out, a)
 
 
+def test_png_16bit_rgb_exact(tmp_path, rng):
+    """DiLiGenT's format, from another writer, through `read_image`: all 16 bits kept."""
+    a = rng.integers(0, 65536, (16, 20, 3)).astype(np.uint16)
+    (tmp_path / "rgb16.png").write_bytes(write_png(a, filters=[1, 2, 3, 4]))
+    out = jio.read_image(tmp_path / "rgb16.png")
+    assert out.shape == (16, 20, 3)
+    np.testing.assert_array_equal(out, (a / 65535).astype(np.float32))
+    # More than 8 bits of information: more distinct levels than 8 bits can hold, and the
+    # values are not 8-bit levels stretched to 16 bits (multiples of 257).
+    q = np.round(out.astype(np.float64) * 65535).astype(np.int64)
+    assert len(np.unique(q)) > 256
+    assert np.any(q % 257 != 0)
+
+
+def test_png_16bit_rgba_interlaced_drops_alpha(tmp_path, rng):
+    a = rng.integers(0, 65536, (9, 10, 4)).astype(np.uint16)
+    (tmp_path / "rgba.png").write_bytes(write_png(a, filters=[1, 2, 3, 4], interlace=True))
+    out = jio.read_image(tmp_path / "rgba.png", dtype=np.float64)
+    np.testing.assert_array_equal(out, a[..., :3] / 65535)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
+def test_write_png_round_trip(tmp_path, rng, dtype, channels):
+    a = rng.integers(0, np.iinfo(dtype).max + 1, size=(7, 9, channels)).astype(dtype)
+    with jio.OutputDir(tmp_path / "out") as out:
+        out.write_png("a.png", a)
+    np.testing.assert_array_equal(decode_png((tmp_path / "out" / "a.png").read_bytes()),
+                                  a[..., 0] if channels == 1 else a)
+    full = np.iinfo(dtype).max
+    expect = a[..., : 1 if channels <= 2 else 3] / full  # alpha dropped
+    got = jio.read_image(tmp_path / "out" / "a.png", dtype=np.float64)
+    np.testing.assert_array_equal(got, expect[..., 0] if channels <= 2 else expect)
+
+
+def test_encode_png_refuses_other_types():
+    with pytest.raises(ValueError, match="uint8 or uint16"):
+        encode_png(np.zeros((4, 4), np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        encode_png(np.zeros((4, 4, 5), np.uint8))
+
+
 def test_png_decoder_reads_pillow_adaptive_filters(tmp_path, rng):
-    """Pillow's encoder picks filters per row (Sub, Paeth, ...): an independent encoder."""
+    """Pillow's encoder picks filters per row (Sub, Paeth, ...): a third encoder."""
     Image = _pillow()
     yy, xx = np.mgrid[0:24, 0:30]
     img = np.stack([xx * 7, yy * 9, (xx + yy) * 4], -1) % 256
@@ -108,16 +147,29 @@ def test_png_decoder_reads_pillow_adaptive_filters(tmp_path, rng):
     np.testing.assert_array_equal(decode_png(data), img)
 
 
-def test_png_encoder_is_read_by_pillow(rng):
+def test_png_palette_and_low_bit_depths(tmp_path, rng):
+    """Palettes become RGB (RGBA with a transparency entry, alpha then dropped); 1-bit grey
+    is stretched to 8 bits (white 255, so 1.0 after scaling)."""
+    Image = _pillow()
+    rgb = rng.integers(0, 256, (8, 10, 3)).astype(np.uint8)
+    pal = Image.fromarray(rgb).quantize(16)
+    pal.save(tmp_path / "p.png")
+    pal.save(tmp_path / "pt.png", transparency=0)
+    expect = np.asarray(pal.convert("RGB")) / 255
+    np.testing.assert_array_equal(jio.read_image(tmp_path / "p.png", dtype=np.float64), expect)
+    np.testing.assert_array_equal(jio.read_image(tmp_path / "pt.png", dtype=np.float64), expect)
+    bits = rng.integers(0, 2, (8, 10)).astype(bool)
+    Image.fromarray(bits).save(tmp_path / "b.png")
+    np.testing.assert_array_equal(jio.read_image(tmp_path / "b.png"), bits.astype(np.float32))
+
+
+def test_png_encoder_is_read_by_pillow(tmp_path, rng):
     Image = _pillow()
     a8 = rng.integers(0, 256, (6, 8, 3)).astype(np.uint8)
     g16 = rng.integers(0, 65536, (6, 8)).astype(np.uint16)
     for a in (a8, g16):
-        with Image.open(io.BytesIO(encode_png(a, filter_type=[1, 2, 3, 4]))) as im:
+        with Image.open(io.BytesIO(encode_png(a))) as im:
             np.testing.assert_array_equal(np.asarray(im), a)
-
-
-# ------------------------------------------------------------------------------ images
 
 
 def test_png_8bit_grey_and_rgb_exact(tmp_path, rng):
@@ -133,46 +185,39 @@ def test_png_8bit_grey_and_rgb_exact(tmp_path, rng):
     np.testing.assert_array_equal(np.round(out_c * 255).astype(np.uint8), c)
 
 
-def test_png_16bit_grey_via_pillow_exact(tmp_path, rng):
+def test_png_16bit_grey_from_pillow_exact(tmp_path, rng):
     Image = _pillow()
     g = rng.integers(0, 65536, (8, 10)).astype(np.uint16)
     Image.fromarray(g).save(tmp_path / "g16.png")
-    with Image.open(tmp_path / "g16.png") as im:
-        assert im.mode.startswith("I")  # Pillow keeps 16-bit grey ("I;16")
     out = jio.read_image(tmp_path / "g16.png", dtype=np.float64)
     np.testing.assert_array_equal(np.round(out * 65535).astype(np.uint16), g)
     np.testing.assert_array_equal(out, g / 65535)
 
 
-def test_png_16bit_rgb_exact(tmp_path, rng):
-    a = rng.integers(0, 65536, (16, 20, 3)).astype(np.uint16)
-    (tmp_path / "rgb16.png").write_bytes(encode_png(a))
-    out = jio.read_image(tmp_path / "rgb16.png")
-    assert out.shape == (16, 20, 3)
-    np.testing.assert_array_equal(out, (a / 65535).astype(np.float32))
-    # More than 8 bits of information: more distinct levels than 8 bits can hold, and the
-    # values are not 8-bit levels stretched to 16 bits (multiples of 257).
-    q = np.round(out.astype(np.float64) * 65535).astype(np.int64)
-    assert len(np.unique(q)) > 256
-    assert np.any(q % 257 != 0)
-
-
 def test_pillow_alone_reduces_16bit_rgb(tmp_path, rng):
-    """Why the built-in decoder exists; if this fails, Pillow has learnt 16-bit RGB."""
+    """Why jaxps does not read PNGs with Pillow: it drops the low byte of 16-bit RGB (the
+    DiLiGenT format). If this fails, Pillow has learnt 16-bit RGB."""
     Image = _pillow()
     a = rng.integers(0, 65536, (8, 10, 3)).astype(np.uint16)
-    (tmp_path / "rgb16.png").write_bytes(encode_png(a))
+    (tmp_path / "rgb16.png").write_bytes(write_png(a))
     with Image.open(tmp_path / "rgb16.png") as im:
         reduced = np.asarray(im)
     assert reduced.dtype == np.uint8
     np.testing.assert_array_equal(reduced, (a >> 8).astype(np.uint8))
 
 
-def test_png_16bit_rgba_filtered_drops_alpha(tmp_path, rng):
-    a = rng.integers(0, 65536, (8, 10, 4)).astype(np.uint16)
-    (tmp_path / "rgba.png").write_bytes(encode_png(a, filter_type=[1, 2, 3, 4]))
-    out = jio.read_image(tmp_path / "rgba.png", dtype=np.float64)
-    np.testing.assert_array_equal(out, a[..., :3] / 65535)
+def test_png_and_tiff_read_without_pillow(tmp_path, rng, monkeypatch):
+    """The default install has no Pillow: nothing in jaxps.io may need it."""
+    tifffile = pytest.importorskip("tifffile")
+    monkeypatch.setitem(sys.modules, "PIL", None)
+    monkeypatch.setitem(sys.modules, "PIL.Image", None)
+    g = rng.integers(0, 65536, (3, 8, 10)).astype(np.uint16)
+    (tmp_path / "1.png").write_bytes(write_png(g[0], interlace=True))
+    (tmp_path / "2.png").write_bytes(write_png(g[1], filters=4))
+    tifffile.imwrite(tmp_path / "3.tif", g[2], photometric="minisblack")
+    out = jio.load_images(tmp_path, dtype=np.float64)
+    expect = g / 65535
+    np.testing.assert_array_equal(out, np.stack(expect))
 
 
 def test_tiff_stacks(tmp_path, rng):
@@ -480,15 +525,30 @@ def test_image_error_paths(tmp_path, rng):
     _raises_naming(lambda: jio.read_image(tmp_path / "nan.npy"), "nan.npy", match="NaN")
     np.save(tmp_path / "int.npy", np.zeros((8, 10), np.int32))
     _raises_naming(lambda: jio.read_image(tmp_path / "int.npy"), "int.npy", match="int32")
-    # corrupt 8-bit PNG read through Pillow
+    # damaged PNGs: one-line errors that say what happened
     _save_pillow(tmp_path / "g8.png", rng.integers(0, 256, (8, 10)).astype(np.uint8))
     data = (tmp_path / "g8.png").read_bytes()
     (tmp_path / "g8.png").write_bytes(data[: len(data) - 30])
-    _raises_naming(lambda: jio.read_image(tmp_path / "g8.png"), "g8.png")
-    # interlaced 16-bit colour is refused, not misread
-    rgb = encode_png(rng.integers(0, 65536, (8, 10, 3)).astype(np.uint16))
-    (tmp_path / "il.png").write_bytes(_patch_ihdr(rgb, interlace=1))
-    _raises_naming(lambda: jio.read_image(tmp_path / "il.png"), "il.png", match="interlaced")
+    _raises_naming(lambda: jio.read_image(tmp_path / "g8.png"), "g8.png", match="truncated")
+    rgb = write_png(rng.integers(0, 65536, (8, 10, 3)).astype(np.uint16))
+    for cut in (40, len(rgb) // 2, len(rgb) - 13):  # in IDAT's header, its data, its CRC
+        (tmp_path / "cut.png").write_bytes(rgb[:cut])
+        _raises_naming(lambda: jio.read_image(tmp_path / "cut.png"), "cut.png",
+                       match="PNG file is truncated")
+    crc_at = rgb.index(b"IEND") - 8  # the last 4 bytes of the IDAT chunk: its CRC
+    bad = bytearray(rgb)
+    bad[crc_at] ^= 0xFF
+    (tmp_path / "crc.png").write_bytes(bytes(bad))
+    e = _raises_naming(lambda: jio.read_image(tmp_path / "crc.png"), "crc.png",
+                       match="PNG file is corrupt")
+    assert "export it again" in str(e)
+    bad = bytearray(rgb)
+    bad[rgb.index(b"IDAT") + 10] ^= 0xFF  # inside the compressed data
+    (tmp_path / "zlib.png").write_bytes(bytes(bad))
+    _raises_naming(lambda: jio.read_image(tmp_path / "zlib.png"), "zlib.png", match="corrupt")
+    (tmp_path / "empty.png").write_bytes(b"")
+    _raises_naming(lambda: jio.read_image(tmp_path / "empty.png"), "empty.png",
+                   match="not a PNG")
     # images of different channel counts
     (tmp_path / "a.png").write_bytes(encode_png(np.zeros((8, 10), np.uint16)))
     (tmp_path / "b.png").write_bytes(encode_png(np.zeros((8, 10, 3), np.uint16)))

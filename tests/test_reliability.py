@@ -342,7 +342,7 @@ def test_mixed_bit_depths_in_one_folder_warn(tmp_path):
 
     jio.write_diligent(tmp_path / "a", np.full((3, 6, 6), 0.5, np.float32),
                        np.asarray(jaxps.lights.ring(3, 30.0)), bit_depth=16)
-    from jaxps.io._png import encode_png
+    from jaxps.io._writers import encode_png
 
     (tmp_path / "a" / "002.png").write_bytes(encode_png(np.full((6, 6), 128, np.uint8)))
     with pytest.warns(jio.MixedFormatWarning, match="mixes sample formats"):

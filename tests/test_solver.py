@@ -232,6 +232,14 @@ def test_library_backends_agree(backend, rig8):
     assert np.mean(err < 0.1) > 0.95
 
 
+def test_jaxopt_backend_without_jaxopt_says_how_to_install(monkeypatch, rig8):
+    """jaxopt is an extra (``jaxps[jaxopt]``): asking for it without it is a clear error."""
+    monkeypatch.setitem(sys.modules, "jaxopt", None)  # what `import jaxopt` sees when absent
+    images = jnp.ones((8, 4, 4))
+    with pytest.raises(ImportError, match=r"pip install 'jaxps\[jaxopt\]'"):
+        jaxps.solve(images, rig8, rf.tagare_eq12(), backend="jaxopt")
+
+
 def test_chunks_reuse_one_compilation(rig8):
     normals, imax = random_normals(700, seed=4)
     rmap = rf.tagare_eq12()

@@ -49,7 +49,15 @@ class MaskedInfo(NamedTuple):
 
 def _pcg(matvec, b, precond, tol, max_steps, stabilise_every=10):
     """Preconditioned CG for a symmetric positive semi-definite ``matvec`` with consistent
-    ``b``; starts from ``precond(b)``. Returns ``(x, (num_steps, rel_residual))``."""
+    ``b``; starts from ``precond(b)``. Returns ``(x, (num_steps, rel_residual))``.
+
+    Why not ``lineax.CG``: measured with ``benchmarks/bench_masked_cg.py`` (lineax 0.1.1,
+    float32), it returns NaN on these systems, because its breakdown test rejects any step
+    length above ``1 / (100 eps n)`` (0.27 at 612×512), which depends on the preconditioner's
+    scale; with the preconditioner scaled by 10⁶ to pass it, it stops later (it also bounds the
+    last step ``||Δx||``) and is no faster: 15 ms against 15 ms at 256², 139 against 87 ms
+    (15 against 9 steps) at 612×512.
+    """
     bnorm = jnp.linalg.norm(b)
     safe_bnorm = jnp.where(bnorm > 0, bnorm, 1.0)
     x = precond(b)

@@ -1,7 +1,7 @@
 r"""Reading real data and writing results (the real-data workflow).
 
-- **Images**: `load_images` (PNG 8/16-bit exact — including 16-bit RGB, which Pillow alone
-  would reduce to 8 bits —, TIFF, ``.npy``), scaled to ``[0, 1]`` by the format's full range.
+- **Images**: `load_images` (PNG 8/16-bit exact — including 16-bit RGB, which Pillow would
+  reduce to 8 bits —, TIFF, ``.npy``), scaled to ``[0, 1]`` by the format's full range.
 - **Lights**: `load_lights` (JSON, CSV, DiLiGenT text files).
 - **Radiometry**: `linearize` (gamma or inverse response curve), `divide_intensities`,
   colour: `to_grey` and `channel_albedo` (per-channel albedo, one normal).
@@ -11,8 +11,9 @@ r"""Reading real data and writing results (the real-data workflow).
   without ``overwrite=True``, the CLI's ``--force``), `angular_error_stats`.
 
 Every problem with a data file raises `DataError` (a ``ValueError``) whose message is one line
-naming the file, what is wrong and how to fix it. Pillow, tifffile and scipy are optional
-(``jaxps[io]``) and imported only when a file needs them.
+naming the file, what is wrong and how to fix it. PNG and TIFF files are read by `imagecodecs`
+and `tifffile` (core dependencies); scipy, for DiLiGenT's ``.mat`` files, is optional
+(``jaxps[io]``). Each is imported only when a file needs it.
 """
 
 from ._diligent import Dataset as Dataset

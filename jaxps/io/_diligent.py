@@ -39,12 +39,11 @@ import numpy as np
 from .. import lights as _lights_mod
 from ..camera import Camera
 from ._errors import DataError
-from ._images import load_images, read_image, to_grey
+from ._images import _read_png, load_images, read_image, to_grey
 from ._lights import check_directions, check_intensities, read_table
 from ._linearize import _divide_in_place as _divide  # the loader owns its images
 from ._linearize import linearize as _linearize
 from ._maps import decode_normal_map, encode_normal_map
-from ._png import decode_png, read_png_file
 from ._writers import OutputDir
 
 __all__ = ["Dataset", "load_diligent", "read_intrinsics", "write_diligent"]
@@ -127,14 +126,10 @@ def _read_normals(directory: Path, hw) -> np.ndarray | None:
         n = np.asarray(d["Normal_gt"], dtype=np.float64)
         where = mat
     elif png.exists():
-        data, hdr = read_png_file(png)
-        if hdr.interlace == 0 and hdr.bit_depth in (8, 16) and hdr.colour_type in (2, 6):
-            n = decode_normal_map(decode_png(data, png))  # exact integers, M from the type
-        else:  # an encoding the built-in decoder does not handle (palette, interlaced)
-            v = read_image(png, dtype=np.float64)
-            if v.ndim != 3:
-                raise DataError(png, "normal map is not an RGB image", "store n as RGB")
-            n = decode_normal_map(v, max_value=1.0)
+        v = _read_png(png)  # exact integers: M follows from the type (255 or 65535)
+        if v.ndim != 3:
+            raise DataError(png, "normal map is not an RGB image", "store n as RGB")
+        n = decode_normal_map(v)
         where = png
     else:
         return None

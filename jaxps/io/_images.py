@@ -7,19 +7,24 @@ TIFF and ``.npy`` data are kept as stored (not rescaled, not clipped). Signed-in
 non-finite values are refused with a `DataError`.
 
 **Channels.** A PNG's alpha channel is dropped (grey+alpha gives grey, RGBA gives RGB);
-palette PNGs become RGB. TIFF and ``.npy`` channels are kept as stored, except that a single
-channel axis is squeezed. A stack is ``(K, H, W)`` (grey) or ``(K, H, W, C)`` (colour).
+palette PNGs become RGB, and grey PNGs of 1, 2 or 4 bits are stretched to 8 bits (white is
+255). TIFF and ``.npy`` channels are kept as stored, except that a single channel axis is
+squeezed. A stack is ``(K, H, W)`` (grey) or ``(K, H, W, C)`` (colour).
 
-**Exactness.** 16-bit colour PNGs are decoded by the built-in decoder of `jaxps.io._png`,
-because Pillow reduces them to 8 bits; every other PNG is read by Pillow (exact for 8-bit and
-16-bit grey) or, when Pillow is not installed, by the built-in decoder where it can.
+**Decoders.** PNG and TIFF are read with `imagecodecs` (libpng) and `tifffile`, both core
+dependencies. Every PNG is decoded exactly: 8- and 16-bit grey, grey+alpha, RGB and RGBA,
+palettes and Adam7 interlacing. Pillow is *not* used: it reduces 16-bit RGB and RGBA PNGs
+(DiLiGenT's format) to 8 bits, silently dropping the low byte of every sample. Measured with
+``benchmarks/bench_load.py`` on a 2-core machine shared with other jobs: 96 frames of 612×512
+16-bit RGB with libpng's adaptive (mostly Paeth) filters load in 2.8 s, 29 ms a frame (the
+NumPy decoder this replaced: 26 s).
 """
 
 from __future__ import annotations
 
-import io
 import os
 import re
+import struct
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
@@ -27,7 +32,6 @@ from pathlib import Path
 import numpy as np
 
 from ._errors import DataError
-from ._png import decode_png, read_png_file
 
 __all__ = ["load_images", "read_image", "to_grey", "channel_albedo", "IMAGE_EXTENSIONS"]
 
@@ -66,38 +70,60 @@ def _scale(arr: np.ndarray, path, dtype) -> np.ndarray:
     )
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(path, "file not found", "check the path and the file name") from None
+    except OSError as e:
+        raise DataError(
+            path, f"cannot read file ({e.strerror or e})", "check permissions"
+        ) from None
+
+
+def _png_is_truncated(data: bytes) -> bool:
+    """Whether the chunk lengths of a PNG run past the end of ``data`` before ``IEND`` (told
+    apart from other damage only to word the error; CRCs are libpng's job)."""
+    pos = len(_PNG_SIGNATURE)
+    while pos + 8 <= len(data):
+        (length,) = struct.unpack(">I", data[pos : pos + 4])
+        if data[pos + 4 : pos + 8] == b"IEND":
+            return False
+        pos += 12 + length
+    return True
+
+
+def decode_png(data: bytes, path=None) -> np.ndarray:
+    """Decode PNG ``data`` exactly (libpng through `imagecodecs`).
+
+    **Returns:** ``uint8`` (bit depth <= 8) or ``uint16`` samples as stored: ``(H, W)`` grey
+    or ``(H, W, C)`` with ``C`` = 2 (grey+alpha), 3 (RGB) or 4 (RGBA); palettes expanded to
+    RGB(A), 1/2/4-bit grey stretched to 8 bits.
+
+    **Raises** a one-line `DataError` naming ``path`` for a file that is not a PNG, is cut
+    off, or is damaged (CRC or compressed-data errors).
+    """
+    import imagecodecs
+
+    if data[:8] != _PNG_SIGNATURE:
+        raise DataError(path, "is not a PNG file (bad signature)", "check the file or its name")
+    try:
+        return imagecodecs.png_decode(data)
+    except (imagecodecs.PngError, ValueError) as e:
+        if _png_is_truncated(data):
+            raise DataError(
+                path, "PNG file is truncated", "the file was cut off; copy or export it again"
+            ) from None
+        raise DataError(
+            path, f"PNG file is corrupt ({e})", "the file is damaged; copy or export it again"
+        ) from None
+
+
 def _read_png(path: Path) -> np.ndarray:
-    data, hdr = read_png_file(path)
-    own_ok = hdr.interlace == 0 and hdr.bit_depth in (8, 16) and hdr.colour_type in (0, 2, 4, 6)
-    colour16 = hdr.bit_depth == 16 and hdr.colour_type in (2, 4, 6)
-    if colour16:
-        arr = decode_png(data, path)  # raises DataError for interlaced files
-    else:
-        try:
-            from PIL import Image
-        except ImportError:
-            if not own_ok:
-                raise DataError(
-                    path,
-                    "reading this kind of PNG (palette, 1/2/4-bit or interlaced) needs Pillow",
-                    "pip install pillow (or jaxps[io])",
-                ) from None
-            arr = decode_png(data, path)
-        else:
-            try:
-                with Image.open(io.BytesIO(data)) as im:
-                    im.load()
-                    if im.mode == "P" or im.mode == "PA":
-                        im = im.convert("RGBA")
-                    arr = np.array(im)
-            except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
-                raise DataError(
-                    path, f"cannot decode PNG ({e})", "the file is damaged; export it again"
-                ) from None
-            if arr.dtype != np.bool_:
-                # Pillow gives uint8 for <= 8 bit and uint16 ("I;16") or int32 ("I") for 16 bit
-                # grey; the header, not the array type, says which full range applies.
-                arr = arr.astype(np.uint16 if hdr.bit_depth == 16 else np.uint8)
+    arr = decode_png(_read_bytes(path), path)
     if arr.ndim == 3 and arr.shape[-1] in (2, 4):  # drop alpha
         arr = arr[..., :-1]
     if arr.ndim == 3 and arr.shape[-1] == 1:
@@ -107,12 +133,8 @@ def _read_png(path: Path) -> np.ndarray:
 
 def _read_tiff(path: Path) -> tuple[np.ndarray, bool]:
     """Returns the array with any sample axis last, and whether it has one."""
-    try:
-        import tifffile
-    except ImportError:
-        raise DataError(
-            path, "reading TIFF files needs tifffile", "pip install tifffile (or jaxps[io])"
-        ) from None
+    import tifffile
+
     try:
         with tifffile.TiffFile(path) as tif:
             series = tif.series[0]
@@ -124,7 +146,7 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, bool]:
         raise DataError(
             path,
             f"cannot read TIFF ({type(e).__name__}: {e})",
-            "check the file (compressed TIFFs may need: pip install imagecodecs)",
+            "check the file, or export it again as an uncompressed or LZW TIFF",
         ) from None
     has_s = "S" in axes
     if has_s:

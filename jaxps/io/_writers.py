@@ -56,7 +56,6 @@ import numpy as np
 
 from ._errors import DataError, OutputRefusedError
 from ._maps import depth_to_uint16, encode_normal_map
-from ._png import encode_png
 
 __all__ = [
     "MARKER",
@@ -200,6 +199,24 @@ def check_not_input(
             )
 
 
+def encode_png(array) -> bytes:
+    """PNG bytes of a ``uint8``/``uint16`` image (bit depth 8/16, see `OutputDir.write_png`);
+    **raises** ``ValueError`` for another sample type or shape."""
+    import imagecodecs
+
+    a = np.asarray(array)
+    if a.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"encode_png: array must be uint8 or uint16, got {a.dtype}")
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[-1] <= 4)) or 0 in a.shape:
+        raise ValueError(
+            "encode_png: array must have shape (H, W) or (H, W, C) with C in 1..4, got "
+            f"{np.shape(array)}"
+        )
+    return imagecodecs.png_encode(np.ascontiguousarray(a))
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically: temporary file beside it, ``fsync``, ``os.replace``.
 
@@ -317,7 +334,8 @@ class OutputDir:
         self.write_bytes(name, buf.getvalue())
 
     def write_png(self, name: str, array) -> None:
-        """``uint8``/``uint16`` ``(H, W[, C])`` array as an 8/16-bit PNG (built-in encoder)."""
+        """``uint8``/``uint16`` ``(H, W[, C])`` array as an 8/16-bit PNG (``C`` = 1 grey,
+        2 grey+alpha, 3 RGB, 4 RGBA; written by libpng through `imagecodecs`)."""
         self.write_bytes(name, encode_png(array))
 
     def write_json(self, name: str, obj) -> None:

@@ -5,7 +5,8 @@ Both solve the same weighted least-squares problem as the fused solver, in the u
 $x = (p, q, \log s)$ for eq. (16) (so $I_{\max} = e^{x_3} > 0$) or $x = (p, q)$ for eq. (17).
 They are exact and general but slow on images (a vmapped ``while_loop`` runs every pixel to
 the slowest one; see PERFORMANCE-NOTES), and serve as references and benchmark baselines.
-jaxopt is imported lazily: it warns that it is no longer maintained.
+jaxopt is optional (``pip install 'jaxps[jaxopt]'``) and imported lazily, with its warning
+that it is no longer maintained silenced (`import_jaxopt`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,25 @@ import jax
 import jax.numpy as jnp
 
 from ._problem import model
+
+#: What `import_jaxopt` says when jaxopt is not installed.
+JAXOPT_MISSING = (
+    "solve: backend='jaxopt' needs the jaxopt package, which is not installed: "
+    "pip install 'jaxps[jaxopt]' (or use backend='optimistix', the maintained library backend)"
+)
+
+
+def import_jaxopt():
+    """Import jaxopt quietly (it warns on import that it is no longer maintained).
+
+    **Raises** ``ImportError`` with the install command when it is not installed."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import jaxopt
+    except ImportError:
+        raise ImportError(JAXOPT_MISSING, name="jaxopt") from None
+    return jaxopt
 
 
 def _residual_log(x, args):
@@ -72,9 +92,7 @@ def jaxopt_solve(rmap, lights, images, sw, imax, g0, s0, *, max_steps, tol, view
     jaxopt's default stopping rule (gradient norm < 1e-6) is unreachable in float32 for many
     pixels, so ``tol`` defaults to a looser, float32-aware value in [`jaxps.solve`][].
     """
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import jaxopt
+    jaxopt = import_jaxopt()
 
     def one(im, w, im_max, g_init, s_init, view):
         x0 = _to_log(g_init, s_init, im_max)

@@ -82,6 +82,10 @@ class SolverOptions:
         float64). **Raises** ``ValueError`` naming the option and the allowed values."""
         if backend not in BACKENDS:
             raise ValueError(f"solve: backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "jaxopt":  # an optional dependency: fail here, before any work
+            from ._backends import import_jaxopt
+
+            import_jaxopt()
         if loss not in LOSSES:
             raise ValueError(f"solve: loss must be 'l2', 'huber' or 'cauchy', got {loss!r}")
         if init not in INIT_MODES:
