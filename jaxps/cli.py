@@ -283,6 +283,52 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
     return res.rmap, res.fit
 
 
+def _colour_note(colour: bool, per_channel: bool) -> str:
+    if not colour:
+        return ""
+    return ", colour (one map per channel)" if per_channel else ", colour (solved on grey)"
+
+
+class _ChannelsAsOne:
+    """The fields of a `SolveResult` the command line writes, from a per-channel solve
+    (`jaxps.colour.solve_channels`): the combined normals and status, the grey I_max, and
+    the observation counts summed over the channels."""
+
+    def __init__(self, cs, weights_grey):
+        import numpy as np
+
+        self.normals, self.status = cs.normals, cs.status
+        self.imax = np.tensordot(cs.imax, weights_grey, axes=([-1], [0]))
+        self.n_used = sum(np.asarray(r.n_used) for r in cs.channels)
+        self.n_inliers = sum(np.asarray(r.n_used if r.n_inliers is None else r.n_inliers)
+                             for r in cs.channels)
+
+    def outlier_fraction(self):
+        import numpy as np
+
+        return np.where(self.n_used > 0, 1.0 - self.n_inliers / np.maximum(self.n_used, 1),
+                        0.0)
+
+
+def _solve_per_channel(images, lights, maps, bar, kw):
+    """``--per-channel``: every channel with its own map, normals combined
+    (`jaxps.colour.solve_channels`); the progress bar counts the channels' pixels."""
+    import numpy as np
+
+    from .colour import solve_channels
+
+    c = images.shape[-1]
+    done = [0]
+
+    def progress(n, total):
+        bar(done[0] * total + n, c * total)
+        if n >= total:
+            done[0] += 1
+
+    cs = solve_channels(images, lights, maps, progress=progress, **kw)
+    return _ChannelsAsOne(cs, np.full(c, 1.0 / c)), cs.imax
+
+
 def _cmd_solve(args, job: bool = False) -> int:
     import numpy as np
 
@@ -314,23 +360,37 @@ def _cmd_solve(args, job: bool = False) -> int:
     k, h, w = grey.shape
     npx = int(mask.sum()) if mask is not None else h * w
     print(f"jaxps solve: {args.data} ({layout}, {k} images {w}x{h}"
-          f"{', colour (solved on grey)' if colour else ''}, {npx} pixels to solve"
+          f"{_colour_note(colour, args.per_channel)}, {npx} pixels to solve"
           f"{f', perspective camera fx = {camera.fx:.1f} px' if perspective else ''})")
+    per_channel = bool(args.per_channel) and colour
+    if args.per_channel and not colour:
+        print("--per-channel: the images have one channel; solved as usual")
     fit = None
-    if rmap is None:
+    views_img = camera.view_vectors((h, w), np.float32) if perspective else None
+    channel_maps = None
+    if per_channel:
+        channel_maps = [rmap] * images.shape[-1] if rmap is not None else [
+            _auto_map(images[..., c], lights, mask, args.imax, sys.stdout, robust=robust,
+                      views=views_img)[0] for c in range(images.shape[-1])]
+        rmap = channel_maps[0]
+    elif rmap is None:
         rmap, fit = _auto_map(grey, lights, mask, args.imax, sys.stdout, robust=robust,
-                              views=camera.view_vectors((h, w), np.float32) if perspective
-                              else None)
+                              views=views_img)
     eq = f"normalized eq. (17), I_max = {args.imax:g}" if args.imax else "unnormalized eq. (16)"
     print(f"map: {args.map} ({type(rmap).__name__}); {eq}"
-          f"{'; robust (outlier-aware)' if robust else ''}")
+          f"{'; robust (outlier-aware)' if robust else ''}"
+          f"{'; one map per channel' if per_channel else ''}")
 
     bar = ProgressBar("solving", enabled=not args.quiet)
-    bar.begin(npx)
+    bar.begin(npx * (images.shape[-1] if per_channel else 1))
+    channel_albedo_pc = None
     try:
-        res = ps_solve(grey, lights, rmap, imax=args.imax, mask=mask, progress=bar,
-                       chunk_size=args.chunk_size, robust=robust,
-                       camera=camera if perspective else None, distributed=job)
+        kw = dict(imax=args.imax, mask=mask, chunk_size=args.chunk_size, robust=robust,
+                  camera=camera if perspective else None, distributed=job)
+        if per_channel:
+            res, channel_albedo_pc = _solve_per_channel(images, lights, channel_maps, bar, kw)
+        else:
+            res = ps_solve(grey, lights, rmap, progress=bar, **kw)
     except ValueError as e:  # lights/images the solver cannot use (coplanar, K < 3, ...)
         raise DataError(args.data, f"cannot solve: {e}", "check the lights and the images") \
             from None
@@ -352,7 +412,9 @@ def _cmd_solve(args, job: bool = False) -> int:
         depth = np.where(dom, depth, np.nan).astype(np.float32)
 
     albedo = None
-    if colour:
+    if channel_albedo_pc is not None:
+        albedo = np.where(solved[..., None], channel_albedo_pc, 0.0).astype(np.float32)
+    elif colour:
         views = camera.view_vectors((h, w), np.float32) if perspective else None
         shading = np.asarray(rmap.image(np.asarray(lights, np.float32),
                                         np.where(solved[..., None], normals, 0.0), views))
@@ -369,6 +431,7 @@ def _cmd_solve(args, job: bool = False) -> int:
         "gamma": args.gamma,
         "integrate": args.integrate,
         "robust": robust,
+        "per_channel_maps": [repr(m) for m in channel_maps] if per_channel else None,
         "camera": None if camera is None else {"K": np.asarray(camera.K).tolist(),
                                                "perspective": bool(perspective)},
         "lights": np.asarray(lights).tolist(),
@@ -676,6 +739,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "discontinuity-preserving BiNI)")
     s.add_argument("--grey", action="store_true",
                    help="convert colour images to grey (no per-channel albedo)")
+    s.add_argument("--per-channel", action="store_true",
+                   help="colour: one reflectance map per channel (with --map auto: fitted per "
+                        "channel), each channel solved with its map and the normals combined "
+                        "by precision (jaxps.colour.solve_channels); the albedo is each "
+                        "channel's I_max. Default: solve the channel mean with one map")
     s.add_argument("--robust", choices=["auto", "on", "off"], default="auto",
                    help="outlier-aware solving (cast shadows, highlights the map does not "
                         "explain): auto = on with --map auto, off with a named map")

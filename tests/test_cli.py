@@ -362,6 +362,20 @@ def test_plain_image_folder_colour(tmp_path, capsys, scene):
     albedo = np.load(out / "albedo.npy")
     assert albedo.shape == (SIZE, SIZE, 3)
     np.testing.assert_allclose(np.median(albedo[mask], axis=0), IMAX * rgb_albedo, rtol=1e-3)
+    # --per-channel: every channel solved with its map (here the same one), the normals
+    # combined; the albedo is each channel's own I_max.
+    out_pc = tmp_path / "out_pc"
+    rc = cli.main(["solve", str(d), "--map", "tagare-eq12", "--out", str(out_pc), "-q",
+                   "--per-channel"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "colour (one map per channel)" in captured.out
+    _, stats = jio.angular_error_stats(np.load(out_pc / "normals.npy"), normals, mask)
+    assert stats["median"] < 0.01 and stats["failed"] == 0
+    np.testing.assert_allclose(np.median(np.load(out_pc / "albedo.npy")[mask], axis=0),
+                               IMAX * rgb_albedo, rtol=1e-3)
+    summary = json.loads((out_pc / "summary.json").read_text())
+    assert len(summary["settings"]["per_channel_maps"]) == 3
     # Without a light file: one data-error line naming the fix.
     (d / "lights.json").unlink()
     assert cli.main(["solve", str(d), "--map", "lambertian", "--out", str(tmp_path / "o2")]) \
