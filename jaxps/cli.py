@@ -149,8 +149,11 @@ def _fmt(x, spec=".3f") -> str:
 # jaxps solve
 
 
-def _load_folder(args):
-    """Images, lights, mask and ground truth from a DiLiGenT folder or a plain image folder."""
+def _load_folder(args, open_stack=None):
+    """Images, lights, mask and ground truth from a DiLiGenT folder or a plain image folder.
+
+    ``open_stack(path)``: instead of `jaxps.io.load_images`, e.g. `jaxps.io.open_stack` (a
+    stack read by row bands; the radiometric steps then apply band by band)."""
     import numpy as np
 
     from .io import (
@@ -182,7 +185,7 @@ def _load_folder(args):
                 )
             lights = lf.directions
     else:
-        images = load_images(d)
+        images = load_images(d) if open_stack is None else open_stack(d)
         layout = "image folder" if d.is_dir() else "image stack"
         light_path = args.lights
         if light_path is None and d.is_dir():
@@ -204,13 +207,14 @@ def _load_folder(args):
                 "give one light per image, in the images' order",
             )
         if args.gamma is not None:
-            images = linearize(images, gamma=float(args.gamma))
+            images = _per_pixel(images, lambda a, i: linearize(a, gamma=float(args.gamma)))
         if lf.intensities is not None:
-            images = divide_intensities(images, lf.intensities)
+            e = np.asarray(lf.intensities)
+            images = _per_pixel(images, lambda a, i: divide_intensities(a, e[i]))
         if args.grey and images.ndim == 4:
             from .io import to_grey
 
-            images = to_grey(images)
+            images = _per_pixel(images, lambda a, i: to_grey(a), grey=True)
         camera = None
         kpath = Path(args.intrinsics) if args.intrinsics else (
             d / "K.txt" if d.is_dir() else None)
@@ -234,7 +238,27 @@ def _load_folder(args):
             f"({images.shape[2]}x{images.shape[1]})",
             "give a mask of the image size",
         )
-    return np.asarray(images), np.asarray(lights), mask, gt, layout, camera
+    images = images if open_stack is not None and layout != "DiLiGenT" else np.asarray(images)
+    return images, np.asarray(lights), mask, gt, layout, camera
+
+
+def _per_pixel(images, fn, *, grey=False):
+    """``fn(images, indices of the images)`` on a loaded stack, or band by band on a
+    `jaxps.io.BandedStack` (out of core; ``grey``: ``fn`` drops the channel axis)."""
+    import numpy as np
+
+    from .io import BandedStack
+
+    if isinstance(images, BandedStack):
+        return images.map(fn, grey=grey)
+    return fn(images, np.arange(len(images)))
+
+
+def _check_integrate_camera(args, camera) -> None:
+    if camera is not None and camera.is_perspective and \
+            args.integrate in ("fft", "dct", "masked"):
+        raise UsageError(f"--integrate {args.integrate} is orthographic but the data has a "
+                         "perspective camera (K.txt / --intrinsics): use auto or bilateral")
 
 
 def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=None):
@@ -279,12 +303,25 @@ def _cmd_solve(args) -> int:
     robust = args.robust == "on" or (args.robust == "auto" and args.map == "auto")
     # before the long part; never into (or above) what this run reads
     check_output(args.out, args.force, inputs=(args.data, args.lights, args.mask))
+    if args.band_rows is not None and args.band_rows < 1:
+        raise UsageError(f"--band-rows must be >= 1, got {args.band_rows}")
+    from ._outofcore import parse_size, plan_bands, solve_banded
+
+    if args.max_memory is not None:
+        try:
+            parse_size(args.max_memory)
+        except ValueError as e:
+            raise UsageError(f"--max-memory: {e}") from None
+    plan = plan_bands(args)
+    if plan is not None:  # images larger than memory: read, solved and written by row bands
+        return solve_banded(args, plan, rmap=rmap, robust=robust, t_start=t_start,
+                            load_folder=_load_folder, check_camera=_check_integrate_camera,
+                            auto_map=_auto_map, progress=ProgressBar("solving",
+                                                                     enabled=not args.quiet))
 
     images, lights, mask, gt, layout, camera = _load_folder(args)
     perspective = camera is not None and camera.is_perspective
-    if perspective and args.integrate in ("fft", "dct", "masked"):
-        raise UsageError(f"--integrate {args.integrate} is orthographic but the data has a "
-                         "perspective camera (K.txt / --intrinsics): use auto or bilateral")
+    _check_integrate_camera(args, camera)
     colour = images.ndim == 4
     grey = to_grey(images) if colour else images
     k, h, w = grey.shape
@@ -592,6 +629,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "explain): auto = on with --map auto, off with a named map")
     s.add_argument("--chunk-size", type=int, default=16384,
                    help="pixels per compiled solver call (progress granularity)")
+    s.add_argument("--max-memory", default=None, metavar="SIZE",
+                   help="memory budget (e.g. 2G): images whose in-memory solve would need more "
+                        "are read, solved and written by row bands (default: half the "
+                        "available memory)")
+    s.add_argument("--band-rows", type=int, default=None, metavar="N",
+                   help="always solve out of core, N image rows per band")
     s.add_argument("--force", action="store_true",
                    help="replace OUT if it is an earlier jaxps output")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -26,7 +26,7 @@ from jaxtyping import ArrayLike
 
 from ._select import ModelComparison, compare_models
 
-__all__ = ["auto_map", "AutoMap", "AUTO_FAMILIES"]
+__all__ = ["auto_map", "AutoMap", "AUTO_FAMILIES", "sample_pixels"]
 
 #: The families tried by default (names of `jaxps.reflectance.by_name`).
 AUTO_FAMILIES = ("torrance-sparrow", "trowbridge-reitz", "phong")
@@ -48,6 +48,17 @@ class AutoMap:
     def fit(self):
         """The chosen family's [`FitResult`][jaxps.fit.FitResult]."""
         return self.comparison.fits[self.name]
+
+
+def sample_pixels(inside, n_pixels: int = 1000, seed: int = 0) -> np.ndarray:
+    """The subsample of step 1: ``n_pixels`` flat indices drawn without replacement from the
+    pixels where ``inside (N,)`` (those of the mask with finite, lit observations), sorted.
+    (Out-of-core solves draw it from a mask computed band by band: the same pixels.)"""
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        raise ValueError("auto_map: no pixel of the mask has finite, lit observations")
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(idx, size=min(idx.size, int(n_pixels)), replace=False))
 
 
 def auto_map(
@@ -85,11 +96,7 @@ def auto_map(
     inside = np.ones(flat.shape[1], bool) if mask is None else np.asarray(mask, bool).ravel()
     with np.errstate(invalid="ignore"):
         inside = inside & np.all(np.isfinite(flat), axis=0) & np.any(flat > 0, axis=0)
-    idx = np.flatnonzero(inside)
-    if idx.size == 0:
-        raise ValueError("auto_map: no pixel of the mask has finite, lit observations")
-    rng = np.random.default_rng(seed)
-    sel = np.sort(rng.choice(idx, size=min(idx.size, int(n_pixels)), replace=False))
+    sel = sample_pixels(inside, n_pixels, seed)
     maps = {name: by_name(name) for name in families}
     kwargs = dict(n_starts=1, robust=robust)
     kwargs.update(fit_kwargs)

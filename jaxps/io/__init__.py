@@ -2,6 +2,9 @@ r"""Reading real data and writing results (the real-data workflow).
 
 - **Images**: `load_images` (PNG 8/16-bit exact — including 16-bit RGB, which Pillow alone
   would reduce to 8 bits —, TIFF, ``.npy``), scaled to ``[0, 1]`` by the format's full range.
+- **Larger than memory**: `open_stack` → `BandedStack`, the stack of `load_images` read
+  by row bands (``jaxps solve`` uses it when the images would not fit, see
+  ``jaxps._outofcore``).
 - **Lights**: `load_lights` (JSON, CSV, DiLiGenT text files).
 - **Radiometry**: `linearize` (gamma or inverse response curve), `divide_intensities`,
   colour: `to_grey` and `channel_albedo` (per-channel albedo, one normal).
@@ -15,6 +18,8 @@ naming the file, what is wrong and how to fix it. Pillow, tifffile and scipy are
 (``jaxps[io]``) and imported only when a file needs them.
 """
 
+from ._bands import BandedStack as BandedStack
+from ._bands import open_stack as open_stack
 from ._diligent import Dataset as Dataset
 from ._diligent import load_diligent as load_diligent
 from ._diligent import read_intrinsics as read_intrinsics
@@ -42,6 +47,7 @@ from ._writers import check_output_dir as check_output_dir
 from ._writers import write_results as write_results
 
 __all__ = [
+    "BandedStack",
     "DataError",
     "Dataset",
     "IMAGE_EXTENSIONS",
@@ -61,6 +67,7 @@ __all__ = [
     "load_images",
     "load_lights",
     "load_response",
+    "open_stack",
     "read_image",
     "read_intrinsics",
     "to_grey",

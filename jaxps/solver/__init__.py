@@ -7,7 +7,8 @@ problem and the batched `Problem` with its light blocks), ``_evaluate`` (cost an
 Gauss–Newton sums), ``_lm`` (the LM loop and its state), ``_start`` (starting normals),
 ``_cascade`` (passes and compaction), ``_multistart`` (second starts, ambiguity),
 ``_uncertainty``, ``_implicit`` (gradients), ``_core`` (the stages of one chunk),
-``_dispatch`` (compilation, chunking, sharding, the persistent cache), ``_result``,
+``_dispatch`` (compilation, chunking, sharding, the persistent cache), ``_stream`` (pixel
+sources read by row bands and output sinks: images larger than memory), ``_result``,
 ``_backends`` (optimistix / jaxopt); XLA:CPU workarounds live in ``jaxps._xla``.
 """
 

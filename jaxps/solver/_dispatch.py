@@ -30,12 +30,13 @@ import numpy as np
 
 from .. import _xla
 from ._core import solve_core
-from ._noise import image_noise
+from ._noise import image_noise, noise_rows, rows_noise
 from ._observations import SHADOW_FRACTION, auto_saturation, image_peak, observations
 from ._problem import Problem
 from ._result import OUTPUT_FIELDS, SolveResult, assemble
 from ._start import host_table, uses_table
 from ._status import Status
+from ._stream import AbstractPixelSource, source_peak
 
 #: Smallest chunk (pixels) of a solve with the default ``chunk_size``: smaller images are
 #: padded to it, so that every image up to this size shares one compilation.
@@ -191,32 +192,58 @@ def _empty_outputs(shape, dtype, n_lights=0):
     return outs
 
 
+def image_levels(images, shape, mask, threshold, saturation, opts, dtype):
+    """The image-level values every chunk shares, from the whole image: ``(threshold,
+    saturation, noise)`` as device scalars (the shadow threshold, ``SHADOW_FRACTION`` of the
+    peak when ``None``; the saturation level, ``"auto"``: the plateau rule; the Immerkær noise
+    estimate, ``inf`` when ``noise_std`` is given). ``images``: a ``(K, N)`` NumPy array or an
+    `AbstractPixelSource` (read band by band: the same values, `jaxps.solver._stream`)."""
+    source = isinstance(images, AbstractPixelSource)
+    k = images.shape[0]
+    if threshold is None or isinstance(saturation, str):
+        peak, n_peak, n_valid = source_peak(images) if source else image_peak(images)
+        if threshold is None:
+            threshold = SHADOW_FRACTION * peak
+        if isinstance(saturation, str):  # "auto"
+            saturation = auto_saturation(peak, n_peak, n_valid, k)
+    sat_level = np.inf if saturation is None else saturation
+    if opts.noise_std is not None:
+        noise = np.inf
+    elif source and len(shape) == 2 and min(shape) >= 3:
+        rows = noise_rows(shape[0])
+        m = None if mask is None else np.asarray(mask).reshape(shape)[rows]
+        m = np.ones((rows.size, shape[1]), bool) if m is None else m
+        noise = rows_noise((images.take_rows(rows, i) for i in range(k)), m, threshold,
+                           sat_level)
+    elif source:
+        noise = np.inf
+    else:
+        noise = image_noise(images, shape, mask, threshold, sat_level)
+    return (jnp.asarray(threshold, dtype), jnp.asarray(sat_level, dtype),
+            jnp.asarray(min(noise, float(jnp.finfo(dtype).max)), dtype))
+
+
 def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_iter,
                   refine_steps, opts, min_lights, shape, backend, chunk_size, progress,
-                  devices, dtype, views=None) -> SolveResult:
+                  devices, dtype, views=None, sink=None) -> SolveResult | None:
     """Concrete inputs: the pixels in ``mask`` in chunks of `bucket_size` (host gathers,
     one compiled function, outputs written in place).
 
-    ``images``: ``(K, N)`` NumPy array (any dtype; converted per chunk to ``dtype``);
+    ``images``: ``(K, N)`` NumPy array (any dtype; converted per chunk to ``dtype``), or an
+    `AbstractPixelSource` (`jaxps.solver._stream`: the same chunks, gathered from it);
     ``mask``: ``(N,)`` bool NumPy array or ``None``; ``imax``: ``(N,)`` or ``None``;
     ``views``: ``(N, 3)`` NumPy per-pixel view vectors (a perspective camera) or ``None``,
-    gathered per chunk like the images (padding pixels: the axis)."""
-    k, npx = images.shape
-    peak, n_peak, n_valid = image_peak(images)
-    if threshold is None:
-        threshold = SHADOW_FRACTION * peak
-    if isinstance(saturation, str):  # "auto"
-        saturation = auto_saturation(peak, n_peak, n_valid, k)
-    thr = jnp.asarray(threshold, dtype)
-    sat = jnp.asarray(np.inf if saturation is None else saturation, dtype)
-    noise = image_noise(images, shape, mask, threshold, np.inf if saturation is None
-                        else saturation) if opts.noise_std is None else np.inf
-    noise = jnp.asarray(min(noise, float(jnp.finfo(dtype).max)), dtype)
+    gathered per chunk like the images (padding pixels: the axis). With an `AbstractSink`
+    ``sink`` each chunk's outputs go to it (host arrays) and nothing is returned."""
+    k = images.shape[0]
+    npx = int(np.prod(shape))
+    thr, sat, noise = image_levels(images, shape, mask, threshold, saturation, opts, dtype)
     idx = None if mask is None else np.flatnonzero(mask)
     n_solve = npx if idx is None else idx.size
-    outs = _empty_outputs(tuple(shape), jnp.dtype(dtype), k if opts.robust else 0)
+    outs = None if sink is not None else \
+        _empty_outputs(tuple(shape), jnp.dtype(dtype), k if opts.robust else 0)
     if n_solve == 0:
-        return assemble(outs, shape, backend, imax is not None)
+        return None if sink is not None else assemble(outs, shape, backend, imax is not None)
     sharding, n_dev = None, 1
     if devices is not None:
         devs = jax.devices() if devices == "all" else list(devices)
@@ -231,12 +258,16 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
     # The start's table depends on the map and the lights only: built once per solve.
     table = jnp.asarray(host_table(rmap, lights, dtype)) if uses_table(rmap, opts.init) else None
     n_chunks = math.ceil(n_solve / size)
+    pending = None  # with a sink: the previous chunk, handed over once the next is dispatched
     for c in range(n_chunks):
         lo, hi = c * size, min((c + 1) * size, n_solve)
         sel = np.arange(lo, hi) if idx is None else idx[lo:hi]
         m = hi - lo
         block = np.zeros((k, size), dtype)
-        block[:, :m] = images[:, lo:hi] if idx is None else images[:, sel]
+        if isinstance(images, AbstractPixelSource):
+            block[:, :m] = images.gather(sel)
+        else:
+            block[:, :m] = images[:, lo:hi] if idx is None else images[:, sel]
         valid = np.zeros(size, bool)
         valid[:m] = True
         im_c = None
@@ -257,12 +288,28 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
                     sharding.mesh, jax.sharding.PartitionSpec(None, "px")))
         res = fn(rmap, lights, *args, thr, sat, noise, n_iter, refine_steps, opts, min_lights,
                  table, vw_c)
-        pos = np.full(size, npx, np.int64)
-        pos[:m] = sel
-        outs = _put(outs, jnp.asarray(pos), res, m)
+        if sink is not None:
+            if pending is not None:
+                _hand_over(sink, *pending)
+            pending = (sel, res, m)
+        else:
+            pos = np.full(size, npx, np.int64)
+            pos[:m] = sel
+            outs = _put(outs, jnp.asarray(pos), res, m)
+            if progress is not None:
+                jax.block_until_ready(outs["status"])  # report work done, not dispatched
+        if progress is not None and (sink is None or c > 0):
+            progress(lo if sink is not None else hi, n_solve)
+    if sink is not None:
+        _hand_over(sink, *pending)
         if progress is not None:
-            jax.block_until_ready(outs["status"])  # report work done, not dispatched
-            progress(hi, n_solve)
+            progress(n_solve, n_solve)
+        return None
     # Not jitted: the outputs already have the image's shape, and a compiled call copied
     # several of them (5000², K = 8: +0.5 GB), donated or not.
     return assemble(outs, tuple(shape), backend, imax is not None)
+
+
+def _hand_over(sink, sel, res, m) -> None:
+    """A chunk's outputs, the first ``m`` rows of each as host arrays, to ``sink``."""
+    sink.write(sel, {name: np.asarray(v)[:m] for name, v in res.items()})

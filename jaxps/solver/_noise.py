@@ -58,24 +58,38 @@ def chi2_quantile_ratio(dof, z):
     return jnp.maximum(1.0 - a + z * jnp.sqrt(a), 0.0) ** 3
 
 
+def noise_rows(h: int, max_rows: int = 256) -> np.ndarray:
+    """The image rows `image_noise` reads for an image of ``h`` rows: ``max_rows`` evenly
+    spaced row triplets (centre ± 1), flattened (ascending, a row may repeat)."""
+    centres = np.unique(np.linspace(1, h - 2, min(max_rows, h - 2)).round().astype(int))
+    return (centres[:, None] + np.arange(-1, 2)[None, :]).ravel()
+
+
 def image_noise(images: np.ndarray, shape, mask=None, threshold=0.0, saturation=np.inf,
                 max_rows: int = 256) -> float:
     """Immerkær's noise estimate (module docs) of a ``(K, N)`` host stack whose pixels have
     the image shape ``shape`` (``(H, W)``; any other shape: ``inf``, no estimate), in the
     images' units: the median over the images of each image's estimate. At most
-    ``max_rows`` row triplets per image are used (evenly spaced), so the cost is bounded
-    for any image size."""
+    ``max_rows`` row triplets per image are used (evenly spaced, `noise_rows`), so the
+    cost is bounded for any image size."""
     if len(shape) != 2 or shape[0] < 3 or shape[1] < 3:
         return float("inf")
     h, w = shape
-    centres = np.unique(np.linspace(1, h - 2, min(max_rows, h - 2)).round().astype(int))
-    rows = (centres[:, None] + np.arange(-1, 2)[None, :]).ravel()
-    k = images.shape[0]
+    rows = noise_rows(h, max_rows)
     m = np.ones((h, w), bool) if mask is None else np.asarray(mask).reshape(h, w)
-    m3 = m[rows].reshape(-1, 3, w)
+    picked = (np.asarray(images[i]).reshape(h, w)[rows] for i in range(images.shape[0]))
+    return rows_noise(picked, m[rows], threshold, saturation)
+
+
+def rows_noise(picked, mask_rows, threshold=0.0, saturation=np.inf) -> float:
+    """`image_noise` from the rows it reads: ``picked`` per image the ``(3T, W)`` rows
+    `noise_rows` names (an iterable, or a ``(K, 3T, W)`` array), ``mask_rows (3T, W)`` the
+    mask there. For sources read in bands (`jaxps.solver._stream`)."""
+    w = mask_rows.shape[-1]
+    m3 = np.asarray(mask_rows, bool).reshape(-1, 3, w)
     estimates = []
-    for i in range(k):
-        img = np.asarray(images[i]).reshape(h, w)[rows].reshape(-1, 3, w).astype(np.float64)
+    for rows_i in picked:
+        img = np.asarray(rows_i).reshape(-1, 3, w).astype(np.float64)
         with np.errstate(invalid="ignore"):
             good = m3 & np.isfinite(img) & (img > threshold) & (img < saturation)
         img = np.where(good, img, 0.0)

@@ -53,6 +53,7 @@ from . import _validate as valid
 from ._dispatch import solve_chunked, solve_traced
 from ._options import SolverOptions
 from ._result import SolveResult
+from ._stream import AbstractPixelSource, AbstractSink
 
 __all__ = ["solve", "SolveResult"]
 
@@ -89,12 +90,15 @@ def solve(
     devices: list | str | None = None,
     camera: Camera | None = None,
     views: Float[ArrayLike, "*S 3"] | None = None,
-) -> SolveResult:
+    sink: AbstractSink | None = None,
+) -> SolveResult | None:
     r"""Solve the photometric stereo equations at every pixel (paper eq. 16 or 17).
 
     **Arguments:**
 
-    - ``images``: ``(K, H, W)`` or ``(K, N)`` linear intensities, one image per light.
+    - ``images``: ``(K, H, W)`` or ``(K, N)`` linear intensities, one image per light; or
+      an [`AbstractPixelSource`][jaxps.solver._stream.AbstractPixelSource] ``(K, H, W)``
+      read in row bands (images larger than memory: [`jaxps.solver._stream`][]).
     - ``lights``: ``(K, 3)`` unit light directions (K ≥ 3, not coplanar).
     - ``rmap``: any [`AbstractReflectanceMap`][jaxps.reflectance.AbstractReflectanceMap].
     - ``imax``: ``None`` → unnormalized eq. (16), $I_{\max}$ estimated per pixel; a scalar
@@ -170,7 +174,12 @@ def solve(
       a camera. The start's inverse-Lambertian table stays the orthographic one (see
       [`jaxps.solver._start`]); the LM iterations use the per-pixel views.
 
-    **Returns:** a [`SolveResult`][jaxps.SolveResult] with maps of shape ``(H, W)``.
+    - ``sink``: an [`AbstractSink`][jaxps.solver._stream.AbstractSink] that receives each
+      chunk's per-pixel outputs (host arrays) instead of image-sized device arrays; ``solve``
+      then returns ``None``. Not under transformations.
+
+    **Returns:** a [`SolveResult`][jaxps.SolveResult] with maps of shape ``(H, W)`` (``None``
+    with a ``sink``).
 
     A converged pixel is ``ok`` only if its residual passes the goodness-of-fit test of
     [`jaxps.solver._noise`] (against ``noise_std`` when given, else a noise level estimated
@@ -227,18 +236,22 @@ def solve(
     as_int32 = jnp.int32 if traced else _int32_scalar
     n_iter, n_refine = as_int32(int(max_steps)), as_int32(int(refine_steps))
     k = lights.shape[0]
+    source = isinstance(images, AbstractPixelSource)
+    if traced and (source or sink is not None):
+        raise ValueError("solve: a pixel source or a sink needs concrete inputs (not under "
+                         "jit/grad/vmap)")
     if traced:
         images_kn = jnp.asarray(images).reshape(k, -1)
         mask_arr = jnp.ones(images_kn.shape[1], bool) if mask_flat is None else mask_flat
         return solve_traced(rmap, lights, images_kn, mask_arr, imax_flat, thr, sat, n_iter,
                             n_refine, opts, int(min_lights), shape, backend,
                             None if views is None else jnp.asarray(views).T)
-    host = np.asarray(images).reshape(k, -1)
+    host = images if source else np.asarray(images).reshape(k, -1)
     return solve_chunked(
         rmap, lights, host, None if mask_flat is None else np.asarray(mask_flat),
         None if imax_flat is None else np.asarray(imax_flat), thr, sat, n_iter, n_refine, opts,
         int(min_lights), shape, backend, chunk_size, progress, devices, dtype,
-        None if views is None else np.asarray(views),
+        None if views is None else np.asarray(views), sink,
     )
 
 
@@ -269,7 +282,7 @@ def _prepare(images, lights, imax, mask):
     """Validate the inputs: ``(images, lights, shape, mask_flat, imax_flat, dtype)``. Images stay
     where they are (a NumPy array is not converted here: the chunks are); their dtype is a
     float dtype JAX can hold."""
-    if not isinstance(images, np.ndarray | jax.Array):
+    if not isinstance(images, np.ndarray | jax.Array | AbstractPixelSource):
         images = np.asarray(images)
     floating = jnp.issubdtype(images.dtype, jnp.floating)
     if not floating and not (jnp.issubdtype(images.dtype, jnp.integer)
