@@ -33,7 +33,8 @@ the ground truth; their images are 612×512).
 
 Everything is written into the all-or-nothing `jaxps.io.OutputDir` as before. What the
 banded run prints and writes equals the in-memory run's, bit for bit (``normals.npy``,
-``status.npy``, ``imax.npy``, ``albedo.npy``, ``outlier_fraction.npy``, the PNGs, the PLY,
+``status.npy``, ``imax.npy``, ``albedo.npy``, ``outlier_fraction.npy``, the PNGs' pixels
+(their bytes differ: libpng's row filters in memory, filter None per band), the PLY,
 the summary's statistics; ``tests/test_outofcore.py``), except:
 
 - the extra ``out of core`` lines and ``settings.bands`` in ``summary.json``;
@@ -508,6 +509,7 @@ def _settings(args, layout, rmap, robust, camera, perspective, lights, plan) -> 
         "gamma": args.gamma,
         "integrate": args.integrate,
         "robust": robust,
+        "per_channel_maps": None,
         "camera": None if camera is None else {"K": np.asarray(camera.K).tolist(),
                                                "perspective": bool(perspective)},
         "lights": np.asarray(lights).tolist(),

@@ -25,7 +25,9 @@ from jaxps.integrate import masked_poisson, write_mesh
 from jaxps.integrate._inplace import masked_poisson_inplace
 from jaxps.io._bands import stack_shape
 from jaxps.io._bandwrite import NpyRows, PngRows, read_npy_rows, write_mesh_rows
-from jaxps.io._png import decode_png, encode_png
+from imagecodecs import png_decode as decode_png
+
+from jaxps.io._writers import encode_png
 from jaxps.surfaces import sphere
 
 SIZE = 160  # 20 000 pixels in the mask: two chunks of the default 16 384 (test_cli's size)
@@ -62,7 +64,10 @@ def _assert_same_outputs(a: Path, b: Path) -> None:
             assert "bands" not in x["settings"] and "bands" in y["settings"]
             y["settings"].pop("bands")
             assert x == y
-        else:  # pictures, mesh, marker
+        elif name.endswith(".png"):  # the same pixels (libpng's filters differ per band)
+            x, y = (decode_png((d / name).read_bytes()) for d in (a, b))
+            assert x.dtype == y.dtype and np.array_equal(x, y), name
+        else:  # mesh, marker
             assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 
@@ -167,7 +172,7 @@ def test_npy_and_png_rows(tmp_path):
             png.write(img[r0:r0 + 8])
         png.close()
         data = (tmp_path / "p.png").read_bytes()
-        assert data == encode_png(img) and np.array_equal(decode_png(data), img)
+        assert np.array_equal(decode_png(data), img)
         (tmp_path / "p.png").unlink()
 
 

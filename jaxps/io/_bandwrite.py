@@ -6,7 +6,8 @@ r"""Writing result maps larger than memory, row band by row band.
   fewer lines, but every page it writes stays resident until the map is closed: writing a
   300 MB normal map through ``np.lib.format.open_memmap`` leaves 300 MB in the RSS.)
 - `PngRows`: a PNG encoded as its rows arrive (one zlib stream in one IDAT chunk, filter
-  None, as `jaxps.io._png.encode_png` with its defaults: the same bytes).
+  None; libpng, behind `jaxps.io._writers.encode_png`, takes the whole image at once): the
+  same pixels as `encode_png`, not the same bytes (libpng chooses its row filters).
 - `write_mesh_rows`: the mesh of `jaxps.integrate.write_mesh` (binary PLY, same bytes)
   from depth and mask bands, without the whole vertex and face arrays (25 million
   vertices: 2 GB of them).
@@ -109,7 +110,7 @@ def npy_bands(path, band_rows: int) -> Iterator[tuple[int, np.ndarray]]:
 class PngRows:
     """A PNG file encoded from row bands (module docs): ``uint8``/``uint16`` rows of
     ``(W[, C])`` samples, ``C`` in 1..4, top to bottom. The compressed rows go into one IDAT
-    chunk (its length patched at the end) as `encode_png` writes them: the same bytes."""
+    chunk (its length patched at the end); decodes to the pixels `encode_png` would write."""
 
     _TYPES = {1: 0, 2: 4, 3: 2, 4: 6}
     _MAX_CHUNK = 2**31 - 1  # PNG's chunk length limit

@@ -98,8 +98,8 @@ def solve(
     **Arguments:**
 
     - ``images``: ``(K, H, W)`` or ``(K, N)`` linear intensities, one image per light; or
-      an [`AbstractPixelSource`][jaxps.solver._stream.AbstractPixelSource] ``(K, H, W)``
-      read in row bands (images larger than memory: [`jaxps.solver._stream`][]).
+      an ``AbstractPixelSource`` ``(K, H, W)`` read in row bands (images larger than
+      memory: `jaxps.solver._stream`).
     - ``lights``: ``(K, 3)`` unit light directions (K ≥ 3, not coplanar).
     - ``rmap``: any [`AbstractReflectanceMap`][jaxps.reflectance.AbstractReflectanceMap].
     - ``imax``: ``None`` → unnormalized eq. (16), $I_{\max}$ estimated per pixel; a scalar
@@ -181,7 +181,7 @@ def solve(
       a camera. The start's inverse-Lambertian table stays the orthographic one (see
       [`jaxps.solver._start`]); the LM iterations use the per-pixel views.
 
-    - ``sink``: an [`AbstractSink`][jaxps.solver._stream.AbstractSink] that receives each
+    - ``sink``: an ``AbstractSink`` (`jaxps.solver._stream`) that receives each
       chunk's per-pixel outputs (host arrays) instead of image-sized device arrays; ``solve``
       then returns ``None``. Not under transformations.
 
