@@ -218,7 +218,7 @@ def render_scene(size: int, k: int, *, noise: float = 0.003, seed: int = 0,
 
 def oracle_lambertian(images, lights, diffuse, sigma):
     """The bound of every Lambertian estimator: least squares on exactly the observations
-    that are diffuse within noise (\|I - diffuse\| < 3 sigma, diffuse > 0), as if an oracle
+    that are diffuse within noise (|I - diffuse| < 3 sigma, diffuse > 0), as if an oracle
     knew the shadows and highlights. ``images, diffuse (K, N)``; returns normals ``(N, 3)``."""
     w = ((np.abs(images - diffuse) < 3.0 * sigma) & (diffuse > 0)).astype(np.float64)
     a = np.asarray(lights, np.float64)
