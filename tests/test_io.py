@@ -768,3 +768,25 @@ def test_write_results_mesh(tmp_path):
     depth = np.where(mask, 1.0 - n[..., 0] ** 2, 0.0)
     jio.write_results(tmp_path / "res", n, mask=mask, depth=depth, mesh="ply", dx=0.5, dy=0.5)
     assert (tmp_path / "res" / "mesh.ply").read_bytes().startswith(b"ply")
+
+
+def test_threaded_load_keeps_order_and_names_the_bad_file(tmp_path, monkeypatch):
+    """Frames decoded by several threads land in their order; the first bad file in the
+    stack's order is the one named (not whichever thread failed first)."""
+    import jaxps.io._images as images_mod
+    from jaxps.io._writers import encode_png
+
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 65536, (11, 9, 7, 3), dtype=np.uint16)
+    for k, f in enumerate(frames):
+        (tmp_path / f"{k:02d}.png").write_bytes(encode_png(f))
+    threaded = jio.load_images(tmp_path)
+    monkeypatch.setattr(images_mod, "LOAD_THREADS", 1)
+    serial = jio.load_images(tmp_path)
+    monkeypatch.undo()
+    assert np.array_equal(threaded, serial)
+    np.testing.assert_array_equal(threaded, (frames / 65535.0).astype(np.float32))
+    for k in (4, 9):
+        (tmp_path / f"{k:02d}.png").write_bytes(b"not a png at all")
+    with pytest.raises(jio.DataError, match="04.png"):
+        jio.load_images(tmp_path)
