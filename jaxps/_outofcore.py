@@ -63,7 +63,6 @@ import shutil
 import sys
 import tempfile
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -368,16 +367,17 @@ def _rows_of(path, band_rows, h):
 
 def solve_banded(args, plan: BandPlan, *, rmap, robust: bool, t_start: float,
                  load_folder: Callable, check_camera: Callable, auto_map: Callable,
-                 progress) -> int:
+                 settings: Callable, report: Callable, progress) -> int:
     """``jaxps solve`` by bands (module docs); ``load_folder(args, open_stack=...)``,
-    ``check_camera(args, camera)``, ``auto_map`` and ``progress`` are the command's own
-    loader, camera check, ``--map auto`` step and progress bar (passed in: this module
-    sits below the command line). **Returns** the exit code."""
+    ``check_camera(args, camera)``, ``auto_map``, ``settings``, ``report`` and ``progress``
+    are the command's own loader, camera check, ``--map auto`` step, ``summary.json``
+    settings, closing lines and progress bar (passed in: this module sits below the
+    command line). **Returns** the exit code."""
     mem = StageMemory()
     scratch = _scratch_dir(args.out)
     try:
         return _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
-                    progress, mem, scratch)
+                    settings, report, progress, mem, scratch)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
         line = mem.close()
@@ -385,8 +385,8 @@ def solve_banded(args, plan: BandPlan, *, rmap, robust: bool, t_start: float,
             print(f"out of core: peak resident memory by stage [GB]: {line}")
 
 
-def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map, progress, mem,
-         scratch):
+def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
+         make_settings, report, progress, mem, scratch):
     import jax
 
     from . import Status
@@ -462,16 +462,10 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
             with mem.stage("depth"):
                 depth, note = _depth(args, plan, paths["normals.npy"], mask, camera,
                                      perspective, (h, w), band)
-        settings = _settings(args, layout, rmap, robust, camera, perspective, lights, plan)
-        if robust:
-            settings["inliers"] = {
-                "observations_usable": sink.n_obs,
-                "observations_inliers": sink.n_kept,
-                "inlier_fraction": sink.n_kept / sink.n_obs if sink.n_obs else None,
-            }
-        if fit is not None:
-            settings["auto_fit"] = {"report": str(fit.report), "imax": fit.imax
-                                    if np.ndim(fit.imax) == 0 else None}
+        settings = make_settings(
+            args, layout, rmap, robust, camera, perspective, lights,
+            inliers=(sink.n_obs, sink.n_kept) if robust else None, fit=fit,
+            extra={"bands": {"band_rows": plan.band_rows, "reason": plan.reason}})
         with mem.stage("write"):
             summary, mesh_note = _write(out, files, paths, albedo_path, depth, mask, (h, w),
                                         plan, settings, robust,
@@ -481,40 +475,8 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
         for line in (note, mesh_note):
             if line:
                 print(line)
-    stats = summary["statistics"]
-    counts = ", ".join(f"{n} {c}" for n, c in stats.get("status_counts", {}).items())
-    print(f"status: {counts}")
-    if robust and settings["inliers"]["inlier_fraction"] is not None:
-        print(f"inliers: {100 * settings['inliers']['inlier_fraction']:.2f} % of "
-              f"{settings['inliers']['observations_usable']} usable observations "
-              "(outlier_fraction.png)")
-    if depth is not None:
-        print(f"depth: integrated ({args.integrate}) over {int(np.isfinite(depth).sum())} "
-              "pixels")
-    print(f"wrote {args.out}/ ({', '.join(summary['files'])}) in "
-          f"{time.perf_counter() - t_start:.1f} s")
+    report(args, summary, settings, robust, depth, t_start)
     return 0
-
-
-def _settings(args, layout, rmap, robust, camera, perspective, lights, plan) -> dict:
-    """The ``settings`` of the in-memory command, and ``bands``."""
-    return {
-        "command": "solve",
-        "data": str(args.data),
-        "layout": layout,
-        "map": args.map,
-        "map_repr": repr(rmap),
-        "equation": "normalized (17)" if args.imax else "unnormalized (16)",
-        "imax": args.imax,
-        "gamma": args.gamma,
-        "integrate": args.integrate,
-        "robust": robust,
-        "per_channel_maps": None,
-        "camera": None if camera is None else {"K": np.asarray(camera.K).tolist(),
-                                               "perspective": bool(perspective)},
-        "lights": np.asarray(lights).tolist(),
-        "bands": {"band_rows": plan.band_rows, "reason": plan.reason},
-    }
 
 
 def _auto_map_banded(source, lights, mask, args, robust, auto_map, views):

@@ -353,13 +353,78 @@ def _solve_per_channel(images, lights, maps, bar, kw):
     return _ChannelsAsOne(cs, np.full(c, 1.0 / c)), cs.imax
 
 
+def _solve_settings(args, layout, rmap, robust, camera, perspective, lights, *, inliers=None,
+                   fit=None, per_channel_maps=None, extra=None) -> dict:
+    """The ``settings`` of ``summary.json`` of ``jaxps solve`` (in memory and by bands):
+    ``inliers`` ``(usable, kept)`` observation counts of a robust solve, ``fit`` the
+    ``--map auto`` fit, ``extra`` more entries (the bands) before those two."""
+    import numpy as np
+
+    settings = {
+        "command": "solve",
+        "data": str(args.data),
+        "layout": layout,
+        "map": args.map,
+        "map_repr": repr(rmap),
+        "equation": "normalized (17)" if args.imax else "unnormalized (16)",
+        "imax": args.imax,
+        "gamma": args.gamma,
+        "integrate": args.integrate,
+        "robust": robust,
+        "per_channel_maps": per_channel_maps,
+        "camera": None if camera is None else {"K": np.asarray(camera.K).tolist(),
+                                               "perspective": bool(perspective)},
+        "lights": np.asarray(lights).tolist(),
+    }
+    settings.update(extra or {})
+    if inliers is not None:
+        n_obs, n_kept = inliers
+        settings["inliers"] = {
+            "observations_usable": n_obs,
+            "observations_inliers": n_kept,
+            "inlier_fraction": n_kept / n_obs if n_obs else None,
+        }
+    if fit is not None:
+        settings["auto_fit"] = {"report": str(fit.report), "imax": fit.imax
+                                if np.ndim(fit.imax) == 0 else None}
+    return settings
+
+
+def _report_solve(args, summary, settings, robust, depth, t_start, *, gt=None, normals=None,
+                 mask=None) -> None:
+    """The closing lines of ``jaxps solve`` (in memory and by bands): status counts,
+    inliers, the error against ``gt`` (with ``normals``), the depth, what was written."""
+    import numpy as np
+
+    from .io import angular_error_stats
+
+    stats = summary["statistics"]
+    counts = ", ".join(f"{n} {c}" for n, c in stats.get("status_counts", {}).items())
+    print(f"status: {counts}")
+    if robust and settings["inliers"]["inlier_fraction"] is not None:
+        print(f"inliers: {100 * settings['inliers']['inlier_fraction']:.2f} % of "
+              f"{settings['inliers']['observations_usable']} usable observations "
+              "(outlier_fraction.png)")
+    if gt is not None:
+        _, es = angular_error_stats(normals, gt, mask)
+        print(f"angular error vs ground truth [deg] over {es['count']} pixels "
+              f"({es['failed']} unsolved): mean {_fmt(es['mean'])}, median "
+              f"{_fmt(es['median'])}, p90 {_fmt(es['p90'])}, rms {_fmt(es['rms'])}, "
+              f"max {_fmt(es['max'])}")
+    if depth is not None:
+        print(f"depth: integrated ({args.integrate}) over {int(np.isfinite(depth).sum())} "
+              "pixels")
+    print(f"wrote {args.out}/ ({', '.join(summary['files'])}) in "
+          f"{time.perf_counter() - t_start:.1f} s")
+
+
 def _cmd_solve(args, job: bool = False) -> int:
     import numpy as np
 
     from . import Status
     from . import solve as ps_solve
     from .integrate import integrate
-    from .io import DataError, angular_error_stats, channel_albedo, to_grey, write_results
+    from .io import DataError, channel_albedo, to_grey, write_results
 
     t_start = time.perf_counter()
     if args.imax is not None and not (np.isfinite(args.imax) and args.imax > 0):
@@ -395,7 +460,8 @@ def _cmd_solve(args, job: bool = False) -> int:
     if plan is not None:  # images larger than memory: read, solved and written by row bands
         return solve_banded(args, plan, rmap=rmap, robust=robust, t_start=t_start,
                             load_folder=_load_folder, check_camera=_check_integrate_camera,
-                            auto_map=_auto_map, progress=ProgressBar("solving",
+                            auto_map=_auto_map, settings=_solve_settings,
+                            report=_report_solve, progress=ProgressBar("solving",
                                                                      enabled=not args.quiet))
     perspective = camera is not None and camera.is_perspective
     _check_integrate_camera(args, camera)
@@ -464,37 +530,16 @@ def _cmd_solve(args, job: bool = False) -> int:
                                         np.where(solved[..., None], normals, 0.0), views))
         albedo = channel_albedo(images, shading, mask=solved)
 
-    settings = {
-        "command": "solve",
-        "data": str(args.data),
-        "layout": layout,
-        "map": args.map,
-        "map_repr": repr(rmap),
-        "equation": "normalized (17)" if args.imax else "unnormalized (16)",
-        "imax": args.imax,
-        "gamma": args.gamma,
-        "integrate": args.integrate,
-        "robust": robust,
-        "per_channel_maps": [repr(m) for m in channel_maps] if per_channel else None,
-        "camera": None if camera is None else {"K": np.asarray(camera.K).tolist(),
-                                               "perspective": bool(perspective)},
-        "lights": np.asarray(lights).tolist(),
-    }
-    outliers = None
+    inliers = outliers = None
     if robust:
         used = np.asarray(res.n_used)
         kept = np.asarray(res.n_inliers)
         inside = status != int(Status.MASKED)
-        n_obs, n_kept = int(used[inside].sum()), int(kept[inside].sum())
-        settings["inliers"] = {
-            "observations_usable": n_obs,
-            "observations_inliers": n_kept,
-            "inlier_fraction": n_kept / n_obs if n_obs else None,
-        }
+        inliers = (int(used[inside].sum()), int(kept[inside].sum()))
         outliers = np.asarray(res.outlier_fraction())
-    if fit is not None:
-        settings["auto_fit"] = {"report": str(fit.report), "imax": fit.imax
-                                if np.ndim(fit.imax) == 0 else None}
+    settings = _solve_settings(
+        args, layout, rmap, robust, camera, perspective, lights, inliers=inliers, fit=fit,
+        per_channel_maps=[repr(m) for m in channel_maps] if per_channel else None)
     status_names = {int(s): s.name for s in Status}
     summary = write_results(
         args.out, normals, mask=mask, imax=imax, albedo=albedo, depth=depth, status=status,
@@ -502,24 +547,8 @@ def _cmd_solve(args, job: bool = False) -> int:
         mesh=None if depth is None else "ply", outliers=outliers,
         camera=camera if perspective else None,
     )
-    stats = summary["statistics"]
-    counts = ", ".join(f"{n} {c}" for n, c in stats.get("status_counts", {}).items())
-    print(f"status: {counts}")
-    if robust and settings["inliers"]["inlier_fraction"] is not None:
-        print(f"inliers: {100 * settings['inliers']['inlier_fraction']:.2f} % of "
-              f"{settings['inliers']['observations_usable']} usable observations "
-              "(outlier_fraction.png)")
-    if gt is not None:
-        _, es = angular_error_stats(normals, gt, mask)
-        print(f"angular error vs ground truth [deg] over {es['count']} pixels "
-              f"({es['failed']} unsolved): mean {_fmt(es['mean'])}, median "
-              f"{_fmt(es['median'])}, p90 {_fmt(es['p90'])}, rms {_fmt(es['rms'])}, "
-              f"max {_fmt(es['max'])}")
-    if depth is not None:
-        print(f"depth: integrated ({args.integrate}) over {int(np.isfinite(depth).sum())} "
-              "pixels")
-    print(f"wrote {args.out}/ ({', '.join(summary['files'])}) in "
-          f"{time.perf_counter() - t_start:.1f} s")
+    _report_solve(args, summary, settings, robust, depth, t_start, gt=gt, normals=normals,
+                 mask=mask)
     return EXIT_OK
 
 
