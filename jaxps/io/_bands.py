@@ -44,6 +44,7 @@ from ._images import (
     _describe,
     _kind,
     _list_dir,
+    _read_npy,
     _read_one,
     _scale,
     to_grey,
@@ -151,16 +152,7 @@ class BandedStack:
 
 def npy_layout(path: str | os.PathLike) -> tuple[int, tuple[int, ...], np.dtype, bool]:
     """``(offset, shape, dtype, fortran)`` of an ``.npy`` file, from its header only."""
-    try:
-        m = np.load(path, mmap_mode="r", allow_pickle=False)
-    except FileNotFoundError:
-        raise DataError(path, "file not found", "check the path and the file name") from None
-    except (OSError, ValueError, EOFError) as e:
-        raise DataError(
-            path, f"cannot read .npy file ({e})", "save it with numpy.save (no pickled objects)"
-        ) from None
-    if not isinstance(m, np.memmap):
-        raise DataError(path, "holds an .npz archive, not one array", "save one array per .npy")
+    m = _read_npy(Path(path), mmap_mode="r")
     out = (int(m.offset), tuple(m.shape), m.dtype, bool(m.flags.f_contiguous and m.ndim > 1
                                                         and not m.flags.c_contiguous))
     m._mmap.close()  # noqa: SLF001 - numpy keeps the map open otherwise

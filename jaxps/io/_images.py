@@ -154,9 +154,11 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, bool]:
     return arr, has_s
 
 
-def _read_npy(path: Path) -> np.ndarray:
+def _read_npy(path: Path, mmap_mode=None) -> np.ndarray:
+    """The array of an ``.npy`` file (``mmap_mode="r"``: a read-only memory map of it), or a
+    `DataError` naming what is wrong with the file."""
     try:
-        arr = np.load(path, allow_pickle=False)
+        arr = np.load(path, mmap_mode=mmap_mode, allow_pickle=False)
     except FileNotFoundError:
         raise DataError(path, "file not found", "check the path and the file name") from None
     except (OSError, ValueError, EOFError) as e:
