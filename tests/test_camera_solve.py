@@ -244,17 +244,24 @@ def test_orthographic_solve_of_perspective_images_is_worse(scene, rig, perspecti
     assert np.median(err) > 0.1 and np.median(err) > 1000 * right
 
 
+def _off_centre_scene(size):
+    """An eq. (12) sphere of ``size``² under the 8-light ring, rendered by a perspective
+    camera whose principal point is off the image centre."""
+    cam = jaxps.Camera.perspective(np.array([[300.0, 0, -40.0], [0, 300.0, 80.0], [0, 0, 1]]))
+    s = jaxps.surfaces.sphere(size)
+    lights = np.asarray(jaxps.lights.ring(8, 40.0))
+    rmap = rf.tagare_eq12()
+    images = np.asarray(jaxps.render(s.normals, lights, rmap, imax=1.0, mask=s.mask,
+                                     camera=cam))
+    return cam, s, lights, rmap, images
+
+
 def test_views_argument_and_joint_fit_under_a_perspective_camera():
     """``views=`` for pixels given as (K, N) (a subsample of an image), and fit.joint with
     views: the roughness of eq. (12) is recovered exactly only with the right views."""
     import equinox as eqx
 
-    cam = jaxps.Camera.perspective(np.array([[300.0, 0, -40.0], [0, 300.0, 80.0], [0, 0, 1]]))
-    s = jaxps.surfaces.sphere(32)
-    lights = np.asarray(jaxps.lights.ring(8, 40.0))
-    rmap = rf.tagare_eq12()
-    images = np.asarray(jaxps.render(s.normals, lights, rmap, imax=1.0, mask=s.mask,
-                                     camera=cam))
+    cam, s, lights, rmap, images = _off_centre_scene(32)
     views = np.asarray(cam.view_vectors((32, 32)))
     idx = np.flatnonzero(s.mask)
     flat = images.reshape(8, -1)[:, idx]
@@ -271,12 +278,7 @@ def test_views_argument_and_joint_fit_under_a_perspective_camera():
 
 
 def test_calibrate_with_views_recovers_the_roughness():
-    cam = jaxps.Camera.perspective(np.array([[300.0, 0, -40.0], [0, 300.0, 80.0], [0, 0, 1]]))
-    s = jaxps.surfaces.sphere(24)
-    lights = np.asarray(jaxps.lights.ring(8, 40.0))
-    rmap = rf.tagare_eq12()
-    images = np.asarray(jaxps.render(s.normals, lights, rmap, imax=1.0, mask=s.mask,
-                                     camera=cam))
+    cam, s, lights, rmap, images = _off_centre_scene(24)
     start = eqx.tree_at(lambda m: m.lobes[0].roughness, rmap, jnp.float32(1.8))
     views = np.asarray(cam.view_vectors((24, 24)))
     fit = jaxps.fit.calibrate(images, lights, s.normals, start, imax=1.0, views=views)
