@@ -167,7 +167,8 @@ def _tiff_layout(path: Path):
         import tifffile
     except ImportError:
         raise DataError(
-            path, "reading TIFF files needs tifffile", "pip install tifffile (or jaxps[io])"
+            path, "reading TIFF files needs tifffile",
+            "pip install tifffile (a jaxps dependency: reinstall jaxps)"
         ) from None
     try:
         with tifffile.TiffFile(path) as tif:
@@ -181,7 +182,7 @@ def _tiff_layout(path: Path):
         raise DataError(
             path,
             f"cannot read TIFF ({type(e).__name__}: {e})",
-            "check the file (compressed TIFFs may need: pip install imagecodecs)",
+            "check the file, or export it again as an uncompressed or LZW TIFF",
         ) from None
     last = ("S" not in axes) or axes.index("S") == len(axes) - 1
     if "S" in axes:
