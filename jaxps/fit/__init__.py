@@ -23,6 +23,7 @@ Every fit returns a [`FitResult`][jaxps.fit.FitResult] with ``.rmap`` (a map lik
 """
 
 from ._auto import AUTO_FAMILIES as AUTO_FAMILIES
+from ._auto import AUTO_FTOL as AUTO_FTOL
 from ._auto import AutoMap as AutoMap
 from ._auto import auto_map as auto_map
 from ._calibrate import calibrate as calibrate

@@ -13,7 +13,11 @@ benchmarks):
 3. model selection by BIC ([`compare_models`][jaxps.fit.compare_models]): the family with
    the lowest $M\ln(\mathrm{RSS}/M) + k\ln M$ over its used observations wins.
 
-The fit runs on the subsample only, so its cost does not grow with the image.
+The fit runs on the subsample only, so its cost does not grow with the image. Measured
+(`benchmarks/bench_robust.py` scenes, 128², warm process): 500 pixels fit the three families
+in 6-9 s at K = 50 and 96 with the same final normals as 1000 pixels (12-16 s): mean
+errors 0.115° / 0.116° (broad, K = 96), 0.101° / 0.100° (narrow, K = 96), 0.143° / 0.156°
+(narrow, K = 50).
 """
 
 from __future__ import annotations
@@ -26,10 +30,18 @@ from jaxtyping import ArrayLike
 
 from ._select import ModelComparison, compare_models
 
-__all__ = ["auto_map", "AutoMap", "AUTO_FAMILIES", "sample_pixels"]
+__all__ = ["auto_map", "AutoMap", "AUTO_FAMILIES", "AUTO_FTOL", "sample_pixels"]
 
 #: The families tried by default (names of `jaxps.reflectance.by_name`).
 AUTO_FAMILIES = ("torrance-sparrow", "trowbridge-reitz", "phong")
+
+#: Relative loss decrease at which each family's outer fit stops (``joint(ftol=...)``): the
+#: robust inner solves make the outer loss rough at ~1e-3 of its value (they stop at their
+#: own tolerance and reclassify outliers), so a tighter stop only adds rejected steps.
+#: Measured (stress scenes of ``benchmarks/bench_robust.py``, 128², K = 50 and 96, warm):
+#: 1e-7 -> 1e-3 cut the evaluations of the three fits from ~125 to ~65 with the same
+#: normals (mean error 0.115° vs 0.116°, broad scene, K = 96).
+AUTO_FTOL = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +62,7 @@ class AutoMap:
         return self.comparison.fits[self.name]
 
 
-def sample_pixels(inside, n_pixels: int = 1000, seed: int = 0) -> np.ndarray:
+def sample_pixels(inside, n_pixels: int = 500, seed: int = 0) -> np.ndarray:
     """The subsample of step 1: ``n_pixels`` flat indices drawn without replacement from the
     pixels where ``inside (N,)`` (those of the mask with finite, lit observations), sorted.
     (Out-of-core solves draw it from a mask computed band by band: the same pixels.)"""
@@ -68,7 +80,7 @@ def auto_map(
     mask: ArrayLike | None = None,
     imax: float | None = None,
     families: tuple[str, ...] | list[str] = AUTO_FAMILIES,
-    n_pixels: int = 1000,
+    n_pixels: int = 500,
     robust: bool = True,
     seed: int = 0,
     views: ArrayLike | None = None,
@@ -98,7 +110,7 @@ def auto_map(
         inside = inside & np.all(np.isfinite(flat), axis=0) & np.any(flat > 0, axis=0)
     sel = sample_pixels(inside, n_pixels, seed)
     maps = {name: by_name(name) for name in families}
-    kwargs = dict(n_starts=1, robust=robust)
+    kwargs = dict(n_starts=1, robust=robust, ftol=AUTO_FTOL)
     kwargs.update(fit_kwargs)
     if imax is not None:
         kwargs["imax"] = imax

@@ -14,12 +14,16 @@ Levenberg–Marquardt on the residuals $e_{lp}(\theta) = w_{lp}(s_p^* R(i_l, n_p
 
 $$\frac{de}{d\theta} = \frac{\partial e}{\partial\theta} + \frac{\partial e}{\partial x}
 \frac{dx^*}{d\theta},\qquad
-\frac{dx^*}{d\theta} = -\Bigl(\nabla^2_{xx} C_p\Bigr)^{-1}\nabla^2_{x\theta} C_p .$$
+\frac{dx^*}{d\theta} = -\Bigl(\nabla^2_{xx} C_p\Bigr)^{-1}\nabla^2_{x\theta} C_p
+\approx -\bigl(J_x^\top J_x\bigr)^{-1} J_x^\top J_\theta ,$$
 
-(With the Gauss–Newton Hessians this is the variable-projection Jacobian of Golub & Pereyra,
-1973: the parameter Jacobian projected off the span of the per-pixel unknowns.) Its
-gradient $J^\top e$ equals ``jax.grad`` of [`bilevel_loss`][jaxps.fit.bilevel_loss], which
-differentiates through [`jaxps.solve`][] by the solver's own implicit adjoint.
+with the Gauss–Newton Hessians on the right ($J_x = \partial e/\partial x$,
+$J_\theta = \partial e/\partial\theta$ of the pixel): the parameter Jacobian projected off the
+span of the per-pixel unknowns, the variable-projection Jacobian of Golub & Pereyra (1973)
+in Kaufman's (1975) form. One forward-mode Jacobian per pixel gives it. At the inner
+solution ($J_x^\top e = 0$) its gradient $J^\top e = J_\theta^\top e$ is exact: it equals
+``jax.grad`` of [`bilevel_loss`][jaxps.fit.bilevel_loss], which differentiates through
+[`jaxps.solve`][] by the solver's own implicit adjoint.
 
 **Gauge.** With ``imax=None`` every pixel has its own $I_{\max}$: the map's overall scale is
 not identified, and (unless ``fixed`` is given) the first albedo is held at its start value;
@@ -47,7 +51,7 @@ from jaxtyping import ArrayLike
 from ..lights import validate
 from ..solver import Status, solve
 from ..solver._observations import default_shadow_threshold
-from ..solver._problem import full_cost, residuals
+from ..solver._problem import residuals
 from ._calibrate import _auto_gauge, leaf_value
 from ._lm import levenberg_marquardt
 from ._params import Packer, check_start_map
@@ -90,19 +94,22 @@ def _x_of(normals, s, imax_given):
 
 
 def _pixel_jacobian(x, u, build, lights, images, sw, imax_p, view=None):
-    """Total Jacobian ``(K, P)`` of one pixel's residuals by the implicit function theorem."""
+    r"""Total Jacobian ``(K, P)`` of one pixel's residuals by the implicit function theorem
+    with Gauss–Newton Hessians: one forward-mode Jacobian $[J_x\ J_u]$ of the residuals,
+    then $J = J_u - J_x (J_x^\top J_x)^{-1} J_x^\top J_u$, the projection of $J_u$ off the
+    span of the pixel's unknowns (the variable-projection Jacobian of Kaufman 1975). At the
+    inner solution ($J_x^\top e = 0$) $J^\top e = J_u^\top e$ is the exact gradient of
+    the outer loss whatever Hessian is used; the exact one (second derivatives of the map)
+    compiled and ran ~2x longer for no better outer steps."""
+    d = x.shape[0]
 
-    def e_fn(xx, uu):
-        return residuals(xx, build(uu), lights, images, sw, imax_p, view)
+    def e_fn(z):
+        return residuals(z[:d], build(z[d:]), lights, images, sw, imax_p, view)
 
-    def c_fn(xx, uu):
-        return full_cost(xx, build(uu), lights, images, sw, imax_p, view)
-
-    ju = jax.jacfwd(e_fn, argnums=1)(x, u)
-    jx = jax.jacfwd(e_fn, argnums=0)(x, u)
-    h = jax.hessian(c_fn, argnums=0)(x, u)
-    b = jax.jacfwd(jax.grad(c_fn, argnums=0), argnums=1)(x, u)
-    d = h.shape[0]
+    jz = jax.jacfwd(e_fn)(jnp.concatenate([x, u]))
+    jx, ju = jz[:, :d], jz[:, d:]
+    h = jx.T @ jx
+    b = jx.T @ ju
     scale = jnp.trace(h) / d
     good = jnp.isfinite(scale) & (scale > 0)
     eye = jnp.eye(d, dtype=h.dtype)
@@ -113,30 +120,27 @@ def _pixel_jacobian(x, u, build, lights, images, sw, imax_p, view=None):
     return jnp.where(ok, jtot, 0.0), ok
 
 
-def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
-    """``evaluate(u, full=False)``: the inner [`jaxps.solve`][] at the parameters ``u``, then
-    the outer residuals and their implicit-function-theorem Jacobian (one jitted function).
-    The solve runs outside that jit, through its own compiled core (shared by every
-    evaluation, and cached across calls and processes by the compilation cache); only the
-    Jacobian is compiled here (measured, K = 50, 1000 pixels: the solve traced inside one
-    jit with the Jacobian compiled 1.6x longer)."""
-    imax_given = imax_flat is not None
+def _outer_function(packer, imax_given: bool, has_views: bool):
+    """The compiled outer part of an evaluation: ``(u, arrays, normals, s_px, active, used,
+    clean, lights, imax_flat, views) -> (e, J, n_used, n_px)``, the residuals of the
+    solved pixels and their implicit-function-theorem Jacobian (`_pixel_jacobian`); the
+    map is ``packer.build(u, arrays)``."""
 
     @jax.jit
-    def _outer(u, normals, s_px, active, used, clean, lights, imax_flat, views):
+    def outer(u, arrays, normals, s_px, active, used, clean, lights, imax_flat, views):
         sw = (used & active[:, None]).astype(clean.dtype)  # (N, K)
         x = jax.lax.stop_gradient(_x_of(normals, s_px, imax_given))
 
         def build(uu):
-            return packer.build(uu)["rmap"]
+            return packer.build(uu, arrays)["rmap"]
 
         npx = clean.shape[1]
         im_p = imax_flat if imax_given else jnp.zeros(npx, clean.dtype)
-        v_p = views if views is not None else jnp.zeros((npx, 3), clean.dtype)
+        v_p = views if has_views else jnp.zeros((npx, 3), clean.dtype)
 
         def one(xx, im, w, s, v):
             s = s if imax_given else None
-            v = v if views is not None else None
+            v = v if has_views else None
             return (_pixel_jacobian(xx, u, build, lights, im, w, s, v),
                     residuals(xx, build(u), lights, im, w, s, v))
 
@@ -147,14 +151,46 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
         n_used = jnp.sum(sw * keep[:, None])
         return e.ravel(), jt.reshape(-1, u.shape[0]), n_used, jnp.sum(keep)
 
+    return outer
+
+
+_OUTER_CACHE: dict = {}
+
+
+def _cached_outer(spec, packer, imax_given: bool, has_views: bool):
+    """`_outer_function` shared by every fit of one map structure, fitted slots and
+    problem kind (its compiled code is reused: a second fit of the same family compiles
+    nothing; measured 1.4 s per family and fit before)."""
+    key = (spec, imax_given, has_views)
+    if key not in _OUTER_CACHE:
+        if len(_OUTER_CACHE) >= 16:
+            _OUTER_CACHE.pop(next(iter(_OUTER_CACHE)))
+        _OUTER_CACHE[key] = _outer_function(packer, imax_given, has_views)
+    return _OUTER_CACHE[key]
+
+
+def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
+    """``evaluate(u, full=False)``: the inner [`jaxps.solve`][] at the parameters ``u``, then
+    the outer residuals and their implicit-function-theorem Jacobian (one jitted function).
+    The solve runs outside that jit, through its own compiled core (shared by every
+    evaluation, and cached across calls and processes by the compilation cache); only the
+    Jacobian is compiled here (measured, K = 50, 1000 pixels: the solve traced inside one
+    jit with the Jacobian compiled 1.6x longer)."""
+    imax_given = imax_flat is not None
+    arrays, spec = packer.split()
+    if spec is None:  # a leaf that cannot key a cache: compiled for this fit only
+        outer = _outer_function(packer, imax_given, views is not None)
+    else:
+        outer = _cached_outer(spec, packer, imax_given, views is not None)
+
     def evaluate(u, full=False):
         u = jnp.asarray(u, clean.dtype)
         res = solve(clean, lights, packer.build(u)["rmap"], imax=imax_flat, mask=m,
                     shadow_threshold=thr, views=views, **solve_kw)
         active = _solved(res.status)
         used = (clean.T > thr) if res.inliers is None else res.inliers.T  # robust: inliers
-        e, jac, n_used, n_px = _outer(u, res.normals, res.imax, active, used, clean, lights,
-                                      imax_flat, views)
+        e, jac, n_used, n_px = outer(u, arrays, res.normals, res.imax, active, used, clean,
+                                     lights, imax_flat, views)
         if full:
             return np.asarray(e, float), np.asarray(jac, float), int(n_used), int(n_px), res
         return np.asarray(e, float), np.asarray(jac, float)
@@ -182,6 +218,7 @@ def joint(
     n_starts: int = 2,
     starts: list | None = None,
     max_steps: int = 30,
+    ftol: float = 1e-7,
     shadow_threshold: float | None = None,
     solve_max_steps: int | None = None,
     inner_multistart: bool = True,
@@ -206,7 +243,9 @@ def joint(
     - ``n_starts``: outer fits from ``rmap0`` and ``n_starts − 1`` deterministic perturbations
       of it (±0.5 in the unconstrained coordinates); or ``starts``: a list of start maps.
       The best loss is kept; disagreeing starts with equal loss make the verdict "not unique".
-    - ``max_steps``: outer Levenberg–Marquardt iterations per start (each one solve).
+    - ``max_steps``: outer Levenberg–Marquardt iterations per start (each one solve);
+      ``ftol``: an outer fit stops once an accepted step lowers the loss by less than this
+      fraction of it.
     - ``shadow_threshold``, ``solve_max_steps``: passed to [`jaxps.solve`][].
     - ``inner_multistart``: run the solver's restart safeguard in every outer evaluation
       (default True: with a wrong start map some pixels otherwise settle in a wrong local
@@ -247,7 +286,7 @@ def joint(
     packer = Packer(tree0, fixed=fixed_list, transforms=transforms)
     solve_kw = {"multistart": bool(inner_multistart), "robust": bool(robust)}
     # The fit's pixels in one chunk of their own size (a power of two): the solver's default
-    # buckets start at 16 384 pixels, 16x the work of a 1000-pixel subsample.
+    # buckets start at 16 384 pixels, 32x the work of a 500-pixel subsample.
     n_fit = max(int(jnp.sum(m)), 1)
     if n_fit < 65536:
         solve_kw["chunk_size"] = 1 << (n_fit - 1).bit_length()
@@ -272,7 +311,8 @@ def joint(
     runs = []
     t0 = time.perf_counter()
     for us in u_starts:
-        u, e, jac, hist, conv, n_eval = levenberg_marquardt(evaluate, us, max_steps=max_steps)
+        u, e, jac, hist, conv, n_eval = levenberg_marquardt(evaluate, us, max_steps=max_steps,
+                                                               ftol=ftol)
         runs.append(dict(u=u, loss=float(hist[-1]), history=hist, converged=conv, n_eval=n_eval))
     t_fit = time.perf_counter() - t0
     best = min(range(len(runs)),

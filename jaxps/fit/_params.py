@@ -119,6 +119,10 @@ def _matches(name: str, pattern: str) -> bool:
     return name == pattern or name.endswith("." + pattern)
 
 
+def _is_array(v) -> bool:
+    return isinstance(v, (jax.Array, np.ndarray))
+
+
 class Packer:
     r"""Map the fitted leaves of ``tree`` to an unconstrained vector and back.
 
@@ -183,15 +187,35 @@ class Packer:
         self.u0 = np.concatenate(u0) if u0 else np.zeros(0)
         self.size = self.u0.size
 
-    def build(self, u):
-        """The tree with the fitted leaves replaced by $T(u)$ (traceable)."""
+    def build(self, u, arrays=None):
+        """The tree with the fitted leaves replaced by $T(u)$ (traceable); ``arrays``: the
+        values of the tree's array leaves to build on (default: the start's), as returned
+        by `split`."""
         leaves = list(self.leaves)
+        if arrays is not None:
+            it = iter(arrays)
+            leaves = [next(it) if _is_array(v) else v for v in leaves]
         pos = 0
         for i, kind, shape, dtype in self.slots:
             n = int(np.prod(shape))
             leaves[i] = forward(kind, u[pos:pos + n]).reshape(shape).astype(dtype)
             pos += n
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+    def split(self):
+        """``(arrays, spec)``: the tree's array leaves (a list: traced arguments of a
+        compiled function) and a hashable description of everything else (the structure,
+        the fitted slots and the other leaves), or ``spec = None`` when some other leaf is
+        not hashable. Two packers with equal ``spec`` build the same function of
+        ``(u, arrays)``: a compiled evaluation is reused across fits."""
+        arrays = [v for v in self.leaves if _is_array(v)]
+        rest = tuple(None if _is_array(v) else v for v in self.leaves)
+        spec = (self.treedef, tuple(self.slots), rest)
+        try:
+            hash(spec)
+        except TypeError:
+            spec = None
+        return arrays, spec
 
     def to_u(self, tree) -> np.ndarray:
         """$u = T^{-1}$ of the fitted leaves of a tree with the same structure."""

@@ -184,32 +184,22 @@ def _leaf_key(v):
 
 def _build_host_table(rmap, lights, dtype, samples=None, bins=None, fill=None):
     ps, qs = table_samples(samples)
-    lights = np.asarray(lights, np.float64)
-    r = np.asarray(_model_rows(rmap, jnp.asarray(lights, dtype), jnp.asarray(ps, dtype),
-                               jnp.asarray(qs, dtype)), np.float64)
-    lit = r > 0
-    # The weighted Lambertian least squares of `lambertian_start` (weights: lit), in NumPy.
-    w = lit.astype(np.float64)
-    m = np.einsum("km,ki,kj->mij", w, lights, lights)
-    b = np.einsum("km,ki->mi", w * r, lights)
-    det = np.linalg.det(m)
-    scale = np.trace(m, axis1=1, axis2=2) / 3.0
-    good = np.abs(det) > 1e-6 * scale**3
-    x = np.zeros((ps.size, 3))
-    x[:, 2] = 1.0
-    x[good] = np.linalg.solve(m[good], b[good][:, :, None])[:, :, 0]
-    nz = np.maximum(x[:, 2], 0.18 * np.hypot(x[:, 0], x[:, 1]) + 1e-30)
-    # u = (n_x, n_y) of the estimate's gradient (-x0/nz, -x1/nz), as normal_from_gradient
-    inv = 1.0 / np.sqrt(1.0 + (x[:, 0] / nz) ** 2 + (x[:, 1] / nz) ** 2)
-    ux, uy = x[:, 0] / nz * inv, x[:, 1] / nz * inv
-    usable = lit.sum(axis=0) >= 3
-    table = _table_from_estimates(ps, qs, ux, uy, usable, bins, fill, np)
+    ux, uy, usable = (np.asarray(v, np.float64) for v in _table_estimates(
+        rmap, jnp.asarray(lights, dtype), jnp.asarray(ps, dtype), jnp.asarray(qs, dtype)))
+    table = _table_from_estimates(ps, qs, ux, uy, usable > 0.5, bins, fill, np)
     return table.astype(np.complex128 if dtype == jnp.float64 else np.complex64)
 
 
 @eqx.filter_jit
-def _model_rows(rmap, lights, ps, qs):
-    return model_rows(rmap, lights, ps, qs)
+def _table_estimates(rmap, lights, ps, qs):
+    """The samples' Lambertian estimates ``(u_x, u_y)`` and whether each has ≥ 3 lit lights
+    (as a float), from the map rendered at them: a small compiled function, elementwise
+    over the samples (the same in NumPy float64, with einsums, took 37-134 ms per table at
+    K = 96, more than a 1000-pixel robust solve; a joint fit builds one per evaluation)."""
+    r = model_rows(rmap, lights, ps, qs)  # (K, M)
+    lit = (r > 0).astype(r.dtype)
+    ux, uy = _unit_xy(*lambertian_start(Problem.build(rmap, lights, r, lit)))
+    return ux, uy, (jnp.sum(lit, axis=0) >= 3).astype(r.dtype)
 
 
 def _table_from_estimates(ps, qs, ux, uy, usable, bins, fill, xp):
