@@ -13,9 +13,10 @@ about e). Stops when the relative decrease of the loss falls below ``ftol`` or t
 ``ftol``: that of the Gauss–Newton step, $\tfrac12 g^\top A^{+} g$ with $A = J^\top J$,
 $g = J^\top e$, before a step is tried (the quadratic model has nothing left to gain), and
 that of a damped step, $-(g^\top\delta + \tfrac12\delta^\top A\delta)$, after its
-rejection (when it was not clipped). A joint fit's loss is not smooth at the float level (its inner solves stop at
-their own tolerance and reclassify outliers), so near the minimum the steps are rejected
-one after another; before these rules such a tail took ~10 of a fit's ~30 evaluations.
+rejection (when it was not clipped). A joint fit's loss is not smooth at the float level
+(its inner solves stop at their own tolerance and reclassify outliers), so near the minimum
+the steps are rejected one after another; before these rules such a tail took ~10 of a
+fit's ~30 evaluations.
 """
 
 from __future__ import annotations
