@@ -261,6 +261,15 @@ def test_persistent_compilation_cache(tmp_path, diligent_dir, monkeypatch):
     assert r.returncode == 0, r.stderr
     entries = [p for p in cache.rglob("*") if p.is_file()]
     assert len(entries) >= 1
+    # The solver's chunk function is stored too (`jaxps.solver._exported`); a second
+    # process loads it instead of tracing, with the same result.
+    assert list((cache / "jaxps-exported").glob("chunk-*.bin"))
+    r = subprocess.run(cmd + ["solve", str(diligent_dir), "--map", "lambertian", "--out",
+                              str(tmp_path / "o2"), "-q", "--integrate", "none"],
+                       capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(np.load(tmp_path / "o2" / "normals.npy"),
+                                  np.load(tmp_path / "o1" / "normals.npy"))
     # In-process: which directory is enabled, and none with --no-cache or the variable.
     calls = []
     monkeypatch.setattr(jaxps.solver, "enable_compilation_cache", lambda p=None: calls.append(p))

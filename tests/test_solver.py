@@ -256,6 +256,44 @@ def test_chunks_reuse_one_compilation(rig8):
     np.testing.assert_allclose(np.asarray(res.normals), np.asarray(ref.normals), atol=1e-5)
 
 
+def test_stored_chunk_function_is_loaded_without_tracing(rig8, tmp_path, monkeypatch):
+    """With the persistent cache enabled the chunk function is stored (jax.export) and a
+    process that has not traced it loads it instead: the same outputs, no tracing. Off
+    without the cache and for maps that are not all jaxps' own classes."""
+    from jax._src import compilation_cache
+
+    from jaxps.solver import _exported
+
+    normals, imax = random_normals(300, seed=5)
+    rmap = rf.tagare_eq12()
+    images = jaxps.render(normals, rig8, rmap, imax=imax)
+    monkeypatch.delenv("JAXPS_NO_COMPILATION_CACHE", raising=False)
+    old = jax.config.jax_compilation_cache_dir
+    try:
+        jaxps.enable_compilation_cache(tmp_path)
+        first = jaxps.solve(images, rig8, rmap, chunk_size=512, multistart=False)
+        stored = list((tmp_path / "jaxps-exported").glob("chunk-*.bin"))
+        assert len(stored) == 1
+        monkeypatch.setattr(_exported, "_LOADED", {})  # as a fresh process
+        before = core_module.TRACE_COUNT
+        again = jaxps.solve(images, rig8, rmap, chunk_size=512, multistart=False)
+        assert core_module.TRACE_COUNT == before
+        for name in ("normals", "imax", "status", "residual", "iterations"):
+            np.testing.assert_array_equal(np.asarray(getattr(again, name)),
+                                          np.asarray(getattr(first, name)))
+        # A damaged file is ignored (traced and stored again), never an error.
+        stored[0].write_bytes(b"not an export")
+        monkeypatch.setattr(_exported, "_LOADED", {})
+        third = jaxps.solve(images, rig8, rmap, chunk_size=512, multistart=False)
+        np.testing.assert_array_equal(np.asarray(third.normals), np.asarray(first.normals))
+        assert stored[0].read_bytes() != b"not an export"
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+        compilation_cache.reset_cache()
+    assert _exported._cache_dir() == (None if old is None else
+                                      _exported.Path(old) / "jaxps-exported")
+
+
 def test_new_image_sizes_and_rigs_reuse_the_compilation():
     """Images up to a bucket of 16 384 pixels share one compiled chunk: a second solve on
     another size, mask or rig of the same K traces nothing new."""
@@ -577,7 +615,7 @@ def test_wide_vectors_only_for_jaxps_maps_in_float32():
     """512-bit compilation (XLA:CPU's vector atan crashed there) is limited to float32 and
     maps built from jaxps' own classes."""
     def safe(rmap, dtype):
-        return _dispatch._compiled_chunk(rmap, dtype) is not _dispatch._chunk_default
+        return _dispatch._compiled_chunk(rmap, dtype)[0] is not _dispatch._chunk_default
 
     assert safe(rf.tagare_eq12(), jnp.float32)
     assert safe(GENERAL_MAP, jnp.float32)

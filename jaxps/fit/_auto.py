@@ -90,7 +90,7 @@ def auto_map(
     ``lights (K, 3)`` (module docs).
 
     **Arguments:** ``mask`` the object's pixels (default all); ``imax`` a known scalar
-    $I_{\max}$ (eq. 17) or ``None``; ``families`` map names (`jaxps.reflectance.MAP_NAMES`);
+    $I_{\\max}$ (eq. 17) or ``None``; ``families`` map names (`jaxps.reflectance.MAP_NAMES`);
     ``n_pixels`` the subsample size; ``robust`` outlier-aware inner solves; ``seed`` of the
     subsample; ``views`` the per-pixel unit view vectors ``(H, W, 3)`` of a perspective
     camera (`jaxps.Camera.view_vectors`; default orthographic); ``fit_kwargs`` passed to

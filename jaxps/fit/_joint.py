@@ -41,8 +41,10 @@ different parameters ⇒ not unique.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,6 +52,7 @@ from jaxtyping import ArrayLike
 
 from ..lights import validate
 from ..solver import Status, solve
+from ..solver._exported import stored_call
 from ..solver._observations import default_shadow_threshold
 from ..solver._problem import residuals
 from ._calibrate import _auto_gauge, leaf_value
@@ -120,53 +123,45 @@ def _pixel_jacobian(x, u, build, lights, images, sw, imax_p, view=None):
     return jnp.where(ok, jtot, 0.0), ok
 
 
-def _outer_function(packer, imax_given: bool, has_views: bool):
-    """The compiled outer part of an evaluation: ``(u, arrays, normals, s_px, active, used,
-    clean, lights, imax_flat, views) -> (e, J, n_used, n_px)``, the residuals of the
-    solved pixels and their implicit-function-theorem Jacobian (`_pixel_jacobian`); the
-    map is ``packer.build(u, arrays)``."""
+def _outer_body(build, u, normals, s_px, active, used, clean, lights, imax_flat, views,
+                imax_given: bool):
+    """The outer part of an evaluation (traced): the residuals of the solved pixels and
+    their implicit-function-theorem Jacobian (`_pixel_jacobian`), ``(e, J, n_used, n_px)``;
+    ``build(u)`` is the map at the parameters ``u``."""
+    sw = (used & active[:, None]).astype(clean.dtype)  # (N, K)
+    x = jax.lax.stop_gradient(_x_of(normals, s_px, imax_given))
+    npx = clean.shape[1]
+    im_p = imax_flat if imax_given else jnp.zeros(npx, clean.dtype)
+    v_p = views if views is not None else jnp.zeros((npx, 3), clean.dtype)
 
-    @jax.jit
-    def outer(u, arrays, normals, s_px, active, used, clean, lights, imax_flat, views):
-        sw = (used & active[:, None]).astype(clean.dtype)  # (N, K)
-        x = jax.lax.stop_gradient(_x_of(normals, s_px, imax_given))
+    def one(xx, im, w, s, v):
+        s = s if imax_given else None
+        v = v if views is not None else None
+        return (_pixel_jacobian(xx, u, build, lights, im, w, s, v),
+                residuals(xx, build(u), lights, im, w, s, v))
 
-        def build(uu):
-            return packer.build(uu, arrays)["rmap"]
-
-        npx = clean.shape[1]
-        im_p = imax_flat if imax_given else jnp.zeros(npx, clean.dtype)
-        v_p = views if has_views else jnp.zeros((npx, 3), clean.dtype)
-
-        def one(xx, im, w, s, v):
-            s = s if imax_given else None
-            v = v if has_views else None
-            return (_pixel_jacobian(xx, u, build, lights, im, w, s, v),
-                    residuals(xx, build(u), lights, im, w, s, v))
-
-        (jt, ok), e = jax.vmap(one)(x, clean.T, sw, im_p, v_p)
-        keep = ok & active
-        e = jnp.where(keep[:, None], e, 0.0)
-        jt = jnp.where(keep[:, None, None], jt, 0.0)
-        n_used = jnp.sum(sw * keep[:, None])
-        return e.ravel(), jt.reshape(-1, u.shape[0]), n_used, jnp.sum(keep)
-
-    return outer
+    (jt, ok), e = jax.vmap(one)(x, clean.T, sw, im_p, v_p)
+    keep = ok & active
+    e = jnp.where(keep[:, None], e, 0.0)
+    jt = jnp.where(keep[:, None, None], jt, 0.0)
+    n_used = jnp.sum(sw * keep[:, None])
+    return e.ravel(), jt.reshape(-1, u.shape[0]), n_used, jnp.sum(keep)
 
 
-_OUTER_CACHE: dict = {}
+def _outer_traced(rmap0, u, normals, s_px, active, used, clean, lights, imax_flat, views,
+                  spec, imax_given: bool):
+    """`_outer_body` for the map of a packer `split` ``spec`` built on the arrays of
+    ``rmap0`` (the start map): a function of its arguments only, so one compilation serves
+    every fit of a map structure, and a warm process loads it stored
+    ([`jaxps.solver._exported`]; measured ~0.9 s of tracing per family before)."""
+    def build(uu):
+        return Packer.build_from_spec(spec, uu, {"rmap": rmap0})["rmap"]
+
+    return _outer_body(build, u, normals, s_px, active, used, clean, lights, imax_flat, views,
+                       imax_given)
 
 
-def _cached_outer(spec, packer, imax_given: bool, has_views: bool):
-    """`_outer_function` shared by every fit of one map structure, fitted slots and
-    problem kind (its compiled code is reused: a second fit of the same family compiles
-    nothing; measured 1.4 s per family and fit before)."""
-    key = (spec, imax_given, has_views)
-    if key not in _OUTER_CACHE:
-        if len(_OUTER_CACHE) >= 16:
-            _OUTER_CACHE.pop(next(iter(_OUTER_CACHE)))
-        _OUTER_CACHE[key] = _outer_function(packer, imax_given, has_views)
-    return _OUTER_CACHE[key]
+_outer_compiled = eqx.filter_jit(_outer_traced)
 
 
 def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
@@ -177,11 +172,17 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
     Jacobian is compiled here (measured, K = 50, 1000 pixels: the solve traced inside one
     jit with the Jacobian compiled 1.6x longer)."""
     imax_given = imax_flat is not None
-    arrays, spec = packer.split()
-    if spec is None:  # a leaf that cannot key a cache: compiled for this fit only
-        outer = _outer_function(packer, imax_given, views is not None)
-    else:
-        outer = _cached_outer(spec, packer, imax_given, views is not None)
+    rmap0 = packer.build(jnp.asarray(packer.u0))["rmap"]
+    _, spec = packer.split()
+    if spec is None:  # a leaf that cannot be a static argument: compiled for this fit only
+        one_fit = jax.jit(functools.partial(_outer_body, lambda uu: packer.build(uu)["rmap"]),
+                          static_argnames="imax_given")
+
+    def outer(u, *args):
+        if spec is None:
+            return one_fit(u, *args, imax_given=imax_given)
+        return stored_call("outer", _outer_compiled, _outer_traced, {}, rmap0, u, *args, spec,
+                           imax_given)
 
     def evaluate(u, full=False):
         u = jnp.asarray(u, clean.dtype)
@@ -189,8 +190,8 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
                     shadow_threshold=thr, views=views, **solve_kw)
         active = _solved(res.status)
         used = (clean.T > thr) if res.inliers is None else res.inliers.T  # robust: inliers
-        e, jac, n_used, n_px = outer(u, arrays, res.normals, res.imax, active, used, clean,
-                                     lights, imax_flat, views)
+        e, jac, n_used, n_px = outer(u, res.normals, res.imax, active, used, clean, lights,
+                                     imax_flat, views)
         if full:
             return np.asarray(e, float), np.asarray(jac, float), int(n_used), int(n_px), res
         return np.asarray(e, float), np.asarray(jac, float)

@@ -123,6 +123,17 @@ def _is_array(v) -> bool:
     return isinstance(v, (jax.Array, np.ndarray))
 
 
+def _fill(treedef, slots, leaves, u):
+    """The tree of ``leaves`` with the fitted ``slots`` replaced by $T(u)$."""
+    leaves = list(leaves)
+    pos = 0
+    for i, kind, shape, dtype in slots:
+        n = int(np.prod(shape))
+        leaves[i] = forward(kind, u[pos:pos + n]).reshape(shape).astype(dtype)
+        pos += n
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
 class Packer:
     r"""Map the fitted leaves of ``tree`` to an unconstrained vector and back.
 
@@ -195,12 +206,7 @@ class Packer:
         if arrays is not None:
             it = iter(arrays)
             leaves = [next(it) if _is_array(v) else v for v in leaves]
-        pos = 0
-        for i, kind, shape, dtype in self.slots:
-            n = int(np.prod(shape))
-            leaves[i] = forward(kind, u[pos:pos + n]).reshape(shape).astype(dtype)
-            pos += n
-        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+        return _fill(self.treedef, self.slots, leaves, u)
 
     def split(self):
         """``(arrays, spec)``: the tree's array leaves (a list: traced arguments of a
@@ -216,6 +222,15 @@ class Packer:
         except TypeError:
             spec = None
         return arrays, spec
+
+    @staticmethod
+    def build_from_spec(spec, u, tree):
+        """`build` from a `split` ``spec`` and a ``tree`` of the packer's structure whose
+        array leaves are the ones to build on (traceable; no Packer needed)."""
+        treedef, slots, rest = spec
+        it = iter(v for v in jax.tree_util.tree_leaves(tree) if _is_array(v))
+        leaves = [next(it) if r is None else r for r in rest]
+        return _fill(treedef, slots, leaves, u)
 
     def to_u(self, tree) -> np.ndarray:
         """$u = T^{-1}$ of the fitted leaves of a tree with the same structure."""

@@ -10,7 +10,9 @@ written into preallocated arrays in place (buffer donation).
 
 **Compiled once per machine.** [`enable_compilation_cache`][jaxps.enable_compilation_cache]
 turns on JAX's persistent compilation cache, so a later process loads the compiled solver
-from disk instead of compiling it again (the ``jaxps`` command line does this by default).
+from disk instead of compiling it again (the ``jaxps`` command line does this by default),
+and with it the traced chunk function itself ([`jaxps.solver._exported`]), so that it is
+not traced again either.
 
 **Over the processes of a job** (``distributed=True``, `jaxps.distributed`): the same chunks,
 each process solving a contiguous run of them, the image's statistics computed whole on
@@ -35,6 +37,7 @@ import numpy as np
 from .. import _xla
 from . import _multihost
 from ._core import solve_core
+from ._exported import stored_call
 from ._noise import image_noise, noise_rows, rows_noise
 from ._observations import SHADOW_FRACTION, auto_saturation, image_peak, observations
 from ._problem import Problem
@@ -136,13 +139,14 @@ def _chunk_with_options(options: tuple):
 
 
 def _compiled_chunk(rmap, dtype):
-    """The compiled chunk function: with `jaxps._xla.CPU_COMPILER_OPTIONS` on CPU for
-    float32 maps that declare them safe (`AbstractReflectanceMap.wide_vectors_safe`)."""
+    """``(fn, options)``: the compiled chunk function and its compiler options, with
+    `jaxps._xla.CPU_COMPILER_OPTIONS` on CPU for float32 maps that declare them safe
+    (`AbstractReflectanceMap.wide_vectors_safe`)."""
     opts = _xla.CPU_COMPILER_OPTIONS
     if opts and dtype == jnp.float32 and jax.default_backend() == "cpu" \
             and rmap.wide_vectors_safe():
-        return _chunk_with_options(tuple(sorted(opts.items())))
-    return _chunk_default
+        return _chunk_with_options(tuple(sorted(opts.items()))), dict(opts)
+    return _chunk_default, {}
 
 
 @eqx.filter_jit
@@ -275,7 +279,9 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
         _empty_outputs(tuple(shape), jnp.dtype(dtype), k if opts.robust else 0)
     if n_solve == 0:
         return None if sink is not None else assemble(outs, shape, backend, imax is not None)
-    fn = _compiled_chunk(rmap, dtype)
+    fn, copts = _compiled_chunk(rmap, dtype)
+    if sharding is None and n_proc == 1:  # a warm process loads it without tracing
+        fn = functools.partial(stored_call, "chunk", fn, _chunk, copts)
     lights = jnp.asarray(lights, dtype)
     # The start's table depends on the map and the lights only: built once per solve.
     table = jnp.asarray(host_table(rmap, lights, dtype)) if uses_table(rmap, opts.init) else None

@@ -50,6 +50,7 @@ import numpy as np
 
 from .._xla import materialize, paired_sums, rowsum
 from ._evaluate import model_rows
+from ._exported import stored_call
 from ._lambertian import adjugate3_sym_entries
 from ._problem import Problem, normal_from_gradient
 
@@ -184,14 +185,14 @@ def _leaf_key(v):
 
 def _build_host_table(rmap, lights, dtype, samples=None, bins=None, fill=None):
     ps, qs = table_samples(samples)
-    ux, uy, usable = (np.asarray(v, np.float64) for v in _table_estimates(
-        rmap, jnp.asarray(lights, dtype), jnp.asarray(ps, dtype), jnp.asarray(qs, dtype)))
+    ux, uy, usable = (np.asarray(v, np.float64) for v in stored_call(
+        "table", _table_estimates, _table_estimates_traced, {}, rmap,
+        jnp.asarray(lights, dtype), jnp.asarray(ps, dtype), jnp.asarray(qs, dtype)))
     table = _table_from_estimates(ps, qs, ux, uy, usable > 0.5, bins, fill, np)
     return table.astype(np.complex128 if dtype == jnp.float64 else np.complex64)
 
 
-@eqx.filter_jit
-def _table_estimates(rmap, lights, ps, qs):
+def _table_estimates_traced(rmap, lights, ps, qs):
     """The samples' Lambertian estimates ``(u_x, u_y)`` and whether each has ≥ 3 lit lights
     (as a float), from the map rendered at them: a small compiled function, elementwise
     over the samples (the same in NumPy float64, with einsums, took 37-134 ms per table at
@@ -200,6 +201,9 @@ def _table_estimates(rmap, lights, ps, qs):
     lit = (r > 0).astype(r.dtype)
     ux, uy = _unit_xy(*lambertian_start(Problem.build(rmap, lights, r, lit)))
     return ux, uy, (jnp.sum(lit, axis=0) >= 3).astype(r.dtype)
+
+
+_table_estimates = eqx.filter_jit(_table_estimates_traced)
 
 
 def _table_from_estimates(ps, qs, ux, uy, usable, bins, fill, xp):
