@@ -9,7 +9,8 @@ serialized `jax.export.Exported` next to the compiled code, under a key computed
 tracing:
 
 - the jaxps source (a hash of every ``.py`` file of the package), the versions of JAX,
-  jaxlib and NumPy, the backend, ``XLA_FLAGS`` and the compiler options;
+  jaxlib and NumPy, the backend, ``XLA_FLAGS``, ``jax_enable_x64``, the default matmul
+  precision and the compiler options;
 - the structure of the arguments (the map's classes and static fields, the solver options,
   ``min_lights``) and the shape and dtype of every array argument.
 
@@ -71,7 +72,9 @@ def _key(name: str, args, compiler_options: dict) -> str | None:
     dyn, static = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree_util.tree_flatten(dyn)
     text = repr((
-        _source_hash(), jax.__version__, jaxlib.__version__, np.__version__, jax.default_backend(), os.environ.get("XLA_FLAGS", ""),
+        _source_hash(), jax.__version__, jaxlib.__version__, np.__version__,
+        jax.default_backend(), os.environ.get("XLA_FLAGS", ""),
+        bool(jax.config.jax_enable_x64), jax.config.jax_default_matmul_precision,
         sorted(compiler_options.items()), name, str(treedef),
         [(tuple(v.shape), v.dtype.str) for v in leaves], static,
     ))
