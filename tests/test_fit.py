@@ -128,7 +128,7 @@ def test_calibration_loss_gradient_matches_finite_differences(x64):
 
 
 @pytest.mark.parametrize("imax", [None, 1.0], ids=["eq16-per-pixel-imax", "eq17-known-imax"])
-def test_bilevel_gradient_through_solver_matches_finite_differences(x64, imax):
+def test_bilevel_gradient_through_solver_matches_finite_differences(x64, imax, monkeypatch):
     """jax.grad of the bilevel loss (implicit differentiation of jaxps.solve) = central FD,
     and = the joint fit's implicit-function-theorem Jacobian, J^T e.
 
@@ -165,6 +165,14 @@ def test_bilevel_gradient_through_solver_matches_finite_differences(x64, imax):
         e, jac = evaluate(pk.u0)
         assert 0.5 * e @ e == pytest.approx(float(value), rel=1e-10)
         np.testing.assert_allclose(jac.T @ e, g, rtol=1e-5, atol=1e-8)
+        # A map with a leaf that cannot be a static argument: the per-fit compiled outer
+        # evaluation, the same numbers.
+        arrays, _ = pk.split()
+        monkeypatch.setattr(pk, "split", lambda: (arrays, None))
+        e2, jac2 = _make_eval(pk, lt, clean, m, imf, thr,
+                              {"multistart": False, "max_steps": 40})(pk.u0)
+        np.testing.assert_allclose(e2, e, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(jac2, jac, rtol=1e-10, atol=1e-12)
 
 
 @pytest.fixture(scope="module")

@@ -102,8 +102,10 @@ def _pixel_jacobian(x, u, build, lights, images, sw, imax_p, view=None):
     then $J = J_u - J_x (J_x^\top J_x)^{-1} J_x^\top J_u$, the projection of $J_u$ off the
     span of the pixel's unknowns (the variable-projection Jacobian of Kaufman 1975). At the
     inner solution ($J_x^\top e = 0$) $J^\top e = J_u^\top e$ is the exact gradient of
-    the outer loss whatever Hessian is used; the exact one (second derivatives of the map)
-    compiled and ran ~2x longer for no better outer steps."""
+    the outer loss whatever Hessian is used. Measured against the exact Hessians (second
+    derivatives of the map; K = 96, 1000 px): compile 5.2 → 2.4 s, 34 → 19 ms per
+    evaluation, and ~10 % more outer evaluations (126 against 112 for the three
+    ``auto_map`` families at ftol 1e-7): a net gain."""
     d = x.shape[0]
 
     def e_fn(z):
