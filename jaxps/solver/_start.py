@@ -149,11 +149,8 @@ def inverse_lambertian_table(rmap, lights, dtype, samples=None, bins=None, fill=
     where the bin is empty. ``lights (K, 3)``; pure JAX (traceable in the map's parameters
     and the lights). [`host_table`][] builds the same table for concrete inputs."""
     ps, qs = (jnp.asarray(v, dtype) for v in table_samples(samples))
-    r = model_rows(rmap, lights, ps, qs)  # (K, M), vectorised over the lights
-    lit = (r > 0).astype(dtype)
-    ux, uy = _unit_xy(*lambertian_start(Problem.build(rmap, lights, r, lit)))  # estimates u
-    usable = jnp.sum(lit, axis=0) >= 3
-    return _table_from_estimates(ps, qs, ux, uy, usable, bins, fill, jnp)
+    ux, uy, usable = _table_estimates_traced(rmap, lights, ps, qs)  # the estimates u
+    return _table_from_estimates(ps, qs, ux, uy, usable > 0.5, bins, fill, jnp)
 
 
 def host_table(rmap, lights, dtype):
