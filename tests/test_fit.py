@@ -167,8 +167,7 @@ def test_bilevel_gradient_through_solver_matches_finite_differences(x64, imax, m
         np.testing.assert_allclose(jac.T @ e, g, rtol=1e-5, atol=1e-8)
         # A map with a leaf that cannot be a static argument: the per-fit compiled outer
         # evaluation, the same numbers.
-        arrays, _ = pk.split()
-        monkeypatch.setattr(pk, "split", lambda: (arrays, None))
+        monkeypatch.setattr(pk, "static_spec", lambda: None)
         e2, jac2 = _make_eval(pk, lt, clean, m, imf, thr,
                               {"multistart": False, "max_steps": 40})(pk.u0)
         np.testing.assert_allclose(e2, e, rtol=1e-12, atol=1e-14)

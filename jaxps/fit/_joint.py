@@ -152,7 +152,7 @@ def _outer_body(build, u, normals, s_px, active, used, clean, lights, imax_flat,
 
 def _outer_traced(rmap0, u, normals, s_px, active, used, clean, lights, imax_flat, views,
                   spec, imax_given: bool):
-    """`_outer_body` for the map of a packer `split` ``spec`` built on the arrays of
+    """`_outer_body` for the map of a packer's `static_spec` ``spec`` built on the arrays of
     ``rmap0`` (the start map): a function of its arguments only, so one compilation serves
     every fit of a map structure, and a warm process loads it stored
     ([`jaxps.solver._exported`]; measured ~0.9 s of tracing per family before)."""
@@ -175,7 +175,7 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
     jit with the Jacobian compiled 1.6x longer)."""
     imax_given = imax_flat is not None
     rmap0 = packer.build(jnp.asarray(packer.u0))["rmap"]
-    _, spec = packer.split()
+    spec = packer.static_spec()
     if spec is None:  # a leaf that cannot be a static argument: compiled for this fit only
         one_fit = jax.jit(functools.partial(_outer_body, lambda uu: packer.build(uu)["rmap"]),
                           static_argnames="imax_given")

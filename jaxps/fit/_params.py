@@ -198,35 +198,28 @@ class Packer:
         self.u0 = np.concatenate(u0) if u0 else np.zeros(0)
         self.size = self.u0.size
 
-    def build(self, u, arrays=None):
-        """The tree with the fitted leaves replaced by $T(u)$ (traceable); ``arrays``: the
-        values of the tree's array leaves to build on (default: the start's), as returned
-        by `split`."""
-        leaves = list(self.leaves)
-        if arrays is not None:
-            it = iter(arrays)
-            leaves = [next(it) if _is_array(v) else v for v in leaves]
-        return _fill(self.treedef, self.slots, leaves, u)
+    def build(self, u):
+        """The tree with the fitted leaves replaced by $T(u)$ (traceable)."""
+        return _fill(self.treedef, self.slots, self.leaves, u)
 
-    def split(self):
-        """``(arrays, spec)``: the tree's array leaves (a list: traced arguments of a
-        compiled function) and a hashable description of everything else (the structure,
-        the fitted slots and the other leaves), or ``spec = None`` when some other leaf is
-        not hashable. Two packers with equal ``spec`` build the same function of
-        ``(u, arrays)``: a compiled evaluation is reused across fits."""
-        arrays = [v for v in self.leaves if _is_array(v)]
+    def static_spec(self):
+        """A hashable description of everything but the tree's array leaves (the structure,
+        the fitted slots and the other leaves), or ``None`` when some other leaf is not
+        hashable. With it, `build_from_spec` builds the tree from any tree of the same
+        structure: a compiled function of the arrays is shared by every fit with an equal
+        spec."""
         rest = tuple(None if _is_array(v) else v for v in self.leaves)
         spec = (self.treedef, tuple(self.slots), rest)
         try:
             hash(spec)
         except TypeError:
-            spec = None
-        return arrays, spec
+            return None
+        return spec
 
     @staticmethod
     def build_from_spec(spec, u, tree):
-        """`build` from a `split` ``spec`` and a ``tree`` of the packer's structure whose
-        array leaves are the ones to build on (traceable; no Packer needed)."""
+        """`build` from a `static_spec` ``spec`` and a ``tree`` of the packer's structure
+        whose array leaves are the ones to build on (traceable; no Packer needed)."""
         treedef, slots, rest = spec
         it = iter(v for v in jax.tree_util.tree_leaves(tree) if _is_array(v))
         leaves = [next(it) if r is None else r for r in rest]
