@@ -40,6 +40,7 @@ import numpy as np
 
 _SOURCE_HASH: str | None = None
 _LOADED: dict = {}
+_FAILED: set = set()  # keys whose stored call could not be made or run: traced calls
 
 
 def _source_hash() -> str:
@@ -97,20 +98,27 @@ def stored_call(name: str, fn, raw, compiler_options: dict, rmap, *args):
         key = _key(name, full, compiler_options)
     except Exception:  # noqa: BLE001 - an optimisation only
         key = None
-    if key is None:
+    if key is None or key in _FAILED:
         return fn(rmap, *args)
     dyn, static = eqx.partition(full, eqx.is_array)
     leaves, treedef = jax.tree_util.tree_flatten(dyn)
     call = _LOADED.get(key)
+    if call is not None:
+        return call(*leaves)
+    path = d / f"{name}-{key}.bin"
+    call = _load(path, compiler_options)
     if call is None:
-        call = _load(d / f"{name}-{key}.bin", compiler_options)
-        if call is None:
-            call = _store(d / f"{name}-{key}.bin", raw, treedef, static, leaves,
-                          compiler_options)
-        if call is None:
-            return fn(rmap, *args)
-        _LOADED[key] = call
-    return call(*leaves)
+        call = _store(path, raw, treedef, static, leaves, compiler_options)
+    if call is None:
+        _FAILED.add(key)
+        return fn(rmap, *args)
+    try:  # the first call of a loaded module: any failure means the traced call instead
+        out = call(*leaves)
+    except Exception:  # noqa: BLE001 - an optimisation only
+        _FAILED.add(key)
+        return fn(rmap, *args)
+    _LOADED[key] = call
+    return out
 
 
 def _load(path: Path, compiler_options: dict):
