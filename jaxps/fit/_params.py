@@ -119,10 +119,6 @@ def _matches(name: str, pattern: str) -> bool:
     return name == pattern or name.endswith("." + pattern)
 
 
-def _is_array(v) -> bool:
-    return isinstance(v, (jax.Array, np.ndarray))
-
-
 def _fill(treedef, slots, leaves, u):
     """The tree of ``leaves`` with the fitted ``slots`` replaced by $T(u)$."""
     leaves = list(leaves)
@@ -208,7 +204,7 @@ class Packer:
         hashable. With it, `build_from_spec` builds the tree from any tree of the same
         structure: a compiled function of the arrays is shared by every fit with an equal
         spec."""
-        rest = tuple(None if _is_array(v) else v for v in self.leaves)
+        rest = tuple(None if eqx.is_array(v) else v for v in self.leaves)
         spec = (self.treedef, tuple(self.slots), rest)
         try:
             hash(spec)
@@ -221,7 +217,7 @@ class Packer:
         """`build` from a `static_spec` ``spec`` and a ``tree`` of the packer's structure
         whose array leaves are the ones to build on (traceable; no Packer needed)."""
         treedef, slots, rest = spec
-        it = iter(v for v in jax.tree_util.tree_leaves(tree) if _is_array(v))
+        it = iter(v for v in jax.tree_util.tree_leaves(tree) if eqx.is_array(v))
         leaves = [next(it) if r is None else r for r in rest]
         return _fill(treedef, slots, leaves, u)
 

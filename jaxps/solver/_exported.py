@@ -69,9 +69,9 @@ def _own_map(rmap) -> bool:
         type(m).__module__.startswith("jaxps.") for m in _module_parts(rmap))
 
 
-def _key(name: str, args, compiler_options: dict) -> str | None:
-    dyn, static = eqx.partition(args, eqx.is_array)
-    leaves, treedef = jax.tree_util.tree_flatten(dyn)
+def _key(name: str, treedef, leaves, static, compiler_options: dict) -> str | None:
+    """The stored function's key (module docs) from the arguments' array ``leaves``, the
+    ``treedef`` of their partition and its ``static`` rest; ``None``: not keyable."""
     text = repr((
         _source_hash(), jax.__version__, jaxlib.__version__, np.__version__,
         jax.default_backend(), os.environ.get("XLA_FLAGS", ""),
@@ -93,15 +93,14 @@ def stored_call(name: str, fn, raw, compiler_options: dict, rmap, *args):
     d = _cache_dir()
     if d is None or not _own_map(rmap):
         return fn(rmap, *args)
-    full = (rmap,) + tuple(args)
+    dyn, static = eqx.partition((rmap,) + tuple(args), eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dyn)
     try:
-        key = _key(name, full, compiler_options)
+        key = _key(name, treedef, leaves, static, compiler_options)
     except Exception:  # noqa: BLE001 - an optimisation only
         key = None
     if key is None or key in _FAILED:
         return fn(rmap, *args)
-    dyn, static = eqx.partition(full, eqx.is_array)
-    leaves, treedef = jax.tree_util.tree_flatten(dyn)
     call = _LOADED.get(key)
     if call is not None:
         return call(*leaves)
