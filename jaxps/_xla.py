@@ -12,6 +12,7 @@ eq. (12), K = 8 lights, 65 536 px (PERFORMANCE-NOTES.md).
 | [`subsampled_nanmedian`][] | sorting 1024 values takes ~0.15 ms | a median over ≤ ~256 pixels |
 | [`nth_smallest`][] | sorting 65 536 values takes 20 ms (four quantiles of a chunk: 80 ms, more than half an LM pass) | 1–2 ms: bisection on the float's bit pattern (exact) |
 | [`order_statistic`][] | sorts a ``(50, 16 384)`` array along the lights in 96–105 ms (either axis; ``top_k``: 36 ms) | 11 ms: bisection on the value, 20 counting passes |
+| [`row_reduce`][] | a float ``max`` or ``sum`` over the short leading axis of a ``(K, N)`` array goes to a library kernel: 3.2 / 8.3 ms for ``(8, 65 536)`` | 0.14 ms (elementwise over the rows) |
 | [`scale_pow2`][] | flushes subnormals to zero and may divide by multiplying with the reciprocal, so ``x / y`` is 0 for ``y`` ≳ 2¹²⁶ in float32 (measured: images × 10³⁸ became all zeros) | exact scaling by powers of two for any finite scale |
 | [`CPU_COMPILER_OPTIONS`][] | prefers 256-bit vectors | 512-bit vectors: 10–20 % per LM iteration |
 
@@ -41,6 +42,7 @@ __all__ = [
     "compact_indices",
     "subsampled_nanmedian",
     "rowsum",
+    "row_reduce",
 ]
 
 #: XLA options for the solver's compiled calls on CPU: 512-bit vectors (plain XLA prefers
@@ -163,6 +165,30 @@ def rowsum(rows):
     for b in range(1, n):
         out = out + rows[b]
     return out
+
+
+def row_reduce(x, op, init):
+    """``op``-reduction over the leading axis of ``x (K, N)`` (``op`` elementwise,
+    associative, with identity ``init``), written as elementwise ops over the rows: unrolled
+    for K ≤ 8, else a ``fori_loop`` over blocks of 8 rows (the traced size does not depend on
+    K). XLA:CPU hands an axis-0 float reduction to a library kernel that is slow for a short
+    reduced axis (see the module table)."""
+    k, n = x.shape
+    if k <= 8:
+        out = x[0]
+        for b in range(1, k):
+            out = op(out, x[b])
+        return out
+    nb = -(-k // 8)
+    xb = jnp.pad(x, ((0, nb * 8 - k), (0, 0)), constant_values=init).reshape(nb, 8, n)
+
+    def body(j, acc):
+        blk = xb[j]
+        for b in range(8):
+            acc = op(acc, blk[b])
+        return acc
+
+    return jax.lax.fori_loop(0, nb, body, jnp.full((n,), init, x.dtype))
 
 
 def paired_sums(pairs):

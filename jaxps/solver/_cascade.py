@@ -16,7 +16,10 @@ The work is then about proportional to the pixels still iterating, while the blo
 large enough to amortise the fixed cost of an iteration. All phases run through the *same*
 traced LM loop (a ``fori_loop`` over the phases around the loop over blocks): compile time
 does not grow with the number of passes. Compaction uses
-[`compact_indices`][jaxps._xla.compact_indices].
+[`compact_indices`][jaxps._xla.compact_indices]; a block whose pixels are consecutive (every
+block of phase 0 when the chunk has no inactive pixel) is sliced instead of gathered and
+scattered (measured: K = 8, 65 536 px, 8 blocks of 8192: the scatters of the state took
+~4.4 ms of a ~60 ms solve).
 """
 
 from __future__ import annotations
@@ -97,40 +100,68 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
     m0 = 0 if start_trials is None else start_trials[0].shape[0]
     n_rows = max(m0, N_TRIALS if second is not None else 0)
 
-    def trials_of(phase, gi, src):
+    def trials_of(phase, get, src):
         """The block's candidate starts: the start's (phase 0) or the second start's
-        (phase 2, which also replaces the state by a fresh one at the first candidate)."""
+        (phase 2, which also replaces the state by a fresh one at the first candidate);
+        ``get(x)`` the block's columns of a per-pixel array. The second start's candidates
+        are computed in phase 2 only (a conditional: computed in every block and then
+        discarded, they made the safeguard cost ~25 % of a K = 8 solve with no pixel
+        selected)."""
         if n_rows == 0:
             return src, None, 0
-        nan = jnp.full((n_rows, gi.shape[0]), jnp.nan, problem.dtype)
-        tp = tq = nan
-        if m0:
-            tp = nan.at[:m0].set(start_trials[0][:, gi])
-            tq = nan.at[:m0].set(start_trials[1][:, gi])
-        n_trials = jnp.where(phase == 0, m0, 0)
-        if second is not None:
+
+        def first():
+            nan = jnp.full((n_rows, size), jnp.nan, problem.dtype)
+            tp = tq = nan
+            if m0:
+                tp = nan.at[:m0].set(get(start_trials[0]))
+                tq = nan.at[:m0].set(get(start_trials[1]))
+            return src, (tp, tq), jnp.where(phase == 0, m0, 0).astype(jnp.int32)
+
+        if second is None:
+            return first()
+
+        def second_start():
             ap, aq, alt_p, alt_q = alternative_trials(
                 src, opts.restart_min_angle_deg,
-                few_observations(problem.n_obs[gi], problem.normalized))
-            two = phase == 2
-            fresh = LMState.start(problem, ap, aq, src.s)
-            src = src.where(two, fresh)
-            tp, tq = jnp.where(two, alt_p, tp), jnp.where(two, alt_q, tq)
-            n_trials = jnp.where(two, N_TRIALS, n_trials)
-        return src, (tp, tq), n_trials
+                few_observations(get(problem.n_obs), problem.normalized))
+            return (LMState.start(problem, ap, aq, src.s), (alt_p, alt_q),
+                    jnp.asarray(N_TRIALS, jnp.int32))
+
+        return jax.lax.cond(phase == 2, second_start, first)
 
     def block(phase):
         def fn(carry, idx, valid, gi):
             states, sel2 = carry  # (2, F, N): the packed main and alt states
-            src = states[(phase == 3).astype(jnp.int32)][:, gi]
-            src, trials, n_trials = trials_of(phase, gi, LMState.unpack(src))
+            # A block of consecutive pixels (phase 0 of a chunk without inactive pixels) is
+            # sliced instead of gathered and scattered (the scatter of a block's 17 state
+            # rows took ~0.55 ms, K = 8, 8192 px); both ways give the same block.
+            run = (idx[-1] - idx[0] == size - 1) & valid[-1]
+            lo = jnp.where(run, idx[0], 0).astype(jnp.int32)
+            zero = jnp.zeros((), jnp.int32)
+
+            def get(x):  # the block's columns of x (..., N)
+                return jax.lax.cond(
+                    run, lambda: jax.lax.dynamic_slice_in_dim(x, lo, size, x.ndim - 1),
+                    lambda: x[..., gi])
+
+            def get_state(which):  # state `which` of the block (no copy of the whole state)
+                f = states.shape[1]
+                return jax.lax.cond(
+                    run, lambda: jax.lax.dynamic_slice(states, (which, zero, lo), (1, f, size))[0],
+                    lambda: states[which, :, gi].T)
+
+            src = get_state((phase == 3).astype(jnp.int32))
+            src, trials, n_trials = trials_of(phase, get, LMState.unpack(src))
             # Padding lanes (weight 0) start converged: cost 0, at the float floor.
             src = eqx.tree_at(lambda st: st.cost, src, jnp.where(valid, src.cost, 0.0))
             first = phase % 2 == 0
             spent = jnp.max(jnp.where(valid, src.iters, 0))
             steps = jnp.where(first, n_iter, jnp.maximum(budget - spent, 0))
             stop = jnp.where(first & ((phase == 0) | whole), early, 0)
-            new = run_pass(problem.take(gi, valid), src, opts, steps, stop, trials, n_trials)
+            prob = jax.lax.cond(run, lambda: problem.window(lo, size),
+                                lambda: problem.take(gi, valid))
+            new = run_pass(prob, src, opts, steps, stop, trials, n_trials)
             new = eqx.tree_at(lambda st: st.iters, new, new.iters + src.iters).pack()
             # A continuation starts where the previous pass stopped and LM never increases
             # the cost, so its result is taken (a cost comparison would hinge on rounding).
@@ -138,9 +169,11 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
 
             # Written into main (phases 0, 1) or alt (2, 3): one gather and one scatter.
             which = (phase >= 2).astype(jnp.int32)
-            old = states[which][:, gi]
-            new = jnp.where(take, new, old)
-            return states.at[which, :, idx].set(new.T, mode="drop"), sel2
+            new = jnp.where(take, new, get_state(which))
+            states = jax.lax.cond(
+                run, lambda: jax.lax.dynamic_update_slice(states, new[None], (which, zero, lo)),
+                lambda: states.at[which, :, idx].set(new.T, mode="drop"))
+            return states, sel2
 
         return fn
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._xla import scale_pow2
+from .._xla import row_reduce, scale_pow2
 from ._cascade import run_pass, solve_phases
 from ._evaluate import model_rows
 from ._implicit import implicit_solution
@@ -47,7 +47,8 @@ def _irls(problem: Problem, state, opts: SolverOptions, n_iter, robust_scale):
     base = problem.sw > 0
     scale_px = robust_scale
     if scale_px is None:
-        scale_px = 0.05 * jnp.max(problem.rows(jnp.where(base, problem.images, 0.0)), axis=0)
+        scale_px = 0.05 * row_reduce(problem.rows(jnp.where(base, problem.images, 0.0)),
+                                     jnp.maximum, 0.0)
         scale_px = scale_px + 1e-12
     for _ in range(opts.irls_passes):
         r = problem.blocks(model_rows(problem.rmap, problem.lights.reshape(-1, 3), state.p,
@@ -98,14 +99,19 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
     return inlier_weights(base, base.sw, inl), LMState.unpack(packed), amb, rst, inl
 
 
-def _contradicts_shadows(problem: Problem, solution):
-    """Per pixel: an unused observation (dark: below a tenth of the model) where the model at
-    ``solution = (p, q, s)`` predicts at least a quarter of the pixel's brightest used value
-    (1 in the scaled problem)."""
-    p, q, s = solution
-    r = model_rows(problem.rmap, problem.real_lights, p, q) * s
-    unused = problem.rows(problem.sw) == 0
-    return jnp.any(unused & (r > 0.25) & (problem.rows() < 0.1 * r), axis=0)
+def _contradicts_shadows(problem: Problem, solution, tested):
+    """Per pixel where ``tested``: an unused observation (dark: below a tenth of the model)
+    where the model at ``solution = (p, q, s)`` predicts at least a quarter of the pixel's
+    brightest used value (1 in the scaled problem). The map is rendered only when some pixel
+    is tested (one pass over the lights: ~2.6 ms of a 65 536-pixel chunk at K = 8)."""
+    def test():
+        p, q, s = solution
+        r = model_rows(problem.rmap, problem.real_lights, p, q) * s
+        unused = problem.rows(problem.sw) == 0
+        dark = unused & (r > 0.25) & (problem.rows() < 0.1 * r)
+        return tested & row_reduce(dark, jnp.logical_or, False)
+
+    return jax.lax.cond(jnp.any(tested), test, lambda: jnp.zeros_like(tested))
 
 
 def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: SolverOptions,
@@ -184,8 +190,8 @@ def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: Sol
     # (measured: 51° wrong pixels with 3 of 8 lights lit, the other 5 predicted at 30-70 %
     # of the brightest).
     unverified = (n_in - d) <= 1
-    contradicts = _contradicts_shadows(base_problem, jax.lax.stop_gradient((p, q, s))) \
-        & unverified
+    contradicts = _contradicts_shadows(base_problem, jax.lax.stop_gradient((p, q, s)),
+                                       unverified & active)
     poor, _ = poor_fit(jax.lax.stop_gradient(state.cost), n_in - d, problem.n_obs,
                        problem.brightness, expo, converged, noise_img, opts.noise_std, dtype)
     status = jnp.where(state.done, int(Status.CONVERGED), int(Status.MAX_STEPS))

@@ -120,7 +120,7 @@ def _chunk(rmap, lights, images, mask, imax, threshold, saturation, noise_img, n
     value before anything is squared (`jaxps.solver._core`)."""
     clean, sw, status0, active, n_used = observations(images, mask, threshold, saturation,
                                                       min_lights)
-    peak = jnp.max(jnp.where(sw > 0, clean, 0.0), axis=0)
+    peak = _xla.materialize(_xla.row_reduce(jnp.where(sw > 0, clean, 0.0), jnp.maximum, 0.0))
     expo = jax.lax.stop_gradient(_xla.pow2_exponent(peak))  # scale = 2^expo
     clean = _xla.scale_pow2(clean, -expo)
     imax_s = None if imax is None else _xla.scale_pow2(imax, -expo)

@@ -12,9 +12,17 @@ $e = e' + \delta R$ every sum moves to $s$ exactly (`rereference`); in particula
 $$C = \tfrac12\,(e'^\top e' + 2\delta\, e'^\top R + \delta^2 R^\top R).$$
 
 Near convergence $\delta$ and $e'$ are small, so no large terms cancel (expanding
-$\sum (sR - I)^2$ into $s^2\sum R^2 - 2s\sum RI + \sum I^2$ would lose float32 precision);
-a start without a scale is evaluated with $s_0 = 0$ and then once more with its own $s$
-(see [`jaxps.solver._lm`]).
+$\sum (sR - I)^2$ into $s^2\sum R^2 - 2s\sum RI + \sum I^2$ would lose float32 precision).
+
+**Where the reference comes from** (`reference_scale`). With all lights in one block
+(K ≤ 8) the pass projects first, $s_0 = R^\top I / R^\top R$ over the block, and forms
+$e'$ at that exact scale ($\delta = 0$ up to rounding). With several blocks the reference
+is the scale of the point the step starts from; a point without one (a fresh start) takes
+the projection over the first light block, in a short pass of values only. (Before, a
+fresh start was evaluated with $s_0 = 0$ and then once more with its own scale: one more
+pass per start. Without either, the cost of a start loses its small terms to cancellation
+in float32 and LM stops early at some pixels: measured p99.9 error 2.6e-2° instead of
+2.6e-4°, K = 8.)
 
 **Gauss–Newton.** With $c = (s R^\top D + e^\top D)/R^\top R$ the reduced Jacobian
 $J = sD - Rc^\top$ gives
@@ -55,12 +63,38 @@ def project_scale(s_ref, f, g, s_min):
 SUM_KEYS = ("rr", "rdp", "rdq", "dpdp", "dpdq", "dqdq", "edp", "edq", "er", "ee")
 
 
+def _projection(rw, wi, s_ref):
+    """$R^\top I / R^\top R$ over one light block (``(B, N)`` weighted values and images),
+    ``s_ref`` where $R^\top R = 0$."""
+    ((rr, ri),) = paired_sums([((rw, rw), (rw, wi))])
+    pos = rr > 0
+    return jnp.where(pos, ri / jnp.where(pos, rr, 1.0), s_ref)
+
+
+def reference_scale(problem: Problem, p, q, s_ref, fresh):
+    """The reference scale of a pass at gradients ``p, q`` (module docs): ``s_ref``, and
+    where ``fresh (N,)`` (no scale of its own) the projection over the first light block,
+    computed only when some pixel is fresh. (With one block the pass projects itself.)"""
+    if problem.lights.shape[0] == 1:
+        return s_ref
+
+    def first_block():
+        r = problem.rmap.shading(problem.lights[0], jnp.stack(normal_from_gradient(p, q)), (),
+                                 problem.views)[0]
+        return jnp.where(fresh, _projection(r * problem.sw[0], problem.wi[0], s_ref), s_ref)
+
+    return jax.lax.cond(jnp.any(fresh), first_block, lambda: s_ref)
+
+
 def gauss_newton_sums(problem: Problem, p, q, s):
     """The ten sums of the module docs at gradients ``p, q`` with the residuals
-    $e = sR - I$ of scale ``s`` (each ``(N,)``), as a dict (`SUM_KEYS`). The map sees the
-    problem's per-pixel views (``problem.views``, ``None``: the default view)."""
+    $e = s_0 R - I$ (each ``(N,)``), as a dict (`SUM_KEYS`), and the reference $s_0$: ``s``
+    with several light blocks or a given I_max (eq. 17), else the block's own projection
+    (module docs). The map
+    sees the problem's per-pixel views (``problem.views``, ``None``: the default view)."""
     rmap = problem.rmap
     views = problem.views
+    one_block = problem.lights.shape[0] == 1 and not problem.normalized
 
     def block(acc, args, lights, images, sw, wi):
         pt, qt, st = args
@@ -70,16 +104,21 @@ def gauss_newton_sums(problem: Problem, p, q, s):
         (z,) = materialize([jax.lax.complex(r * sw, dp * sw)])
         rw, dpw = jnp.real(z), jnp.imag(z)
         dqw = materialize(dq * sw)
+        if one_block:
+            st = materialize(_projection(rw, wi, st))
+            acc = acc[:-1] + (st,)
         e = st * rw - wi
         sums = paired_sums([
             ((rw, rw), (rw, dpw)), ((rw, dqw), (dpw, dpw)), ((dpw, dqw), (dqw, dqw)),
             ((e, dpw), (e, dqw)), ((e, rw), (e, e)),
         ])
         flat = [v for pair in sums for v in pair]
-        return tuple(a + v for a, v in zip(acc, flat))
+        return tuple(a + v for a, v in zip(acc, flat)) + acc[len(flat):]
 
     zero = jnp.zeros_like(p)
-    return dict(zip(SUM_KEYS, problem.fold(block, (p, q, s + zero), (zero,) * len(SUM_KEYS))))
+    s = s + zero
+    out = problem.fold(block, (p, q, s), (zero,) * len(SUM_KEYS) + (s,))
+    return dict(zip(SUM_KEYS, out[:-1])), out[-1]
 
 
 def rereference(sums, delta):
@@ -93,14 +132,17 @@ def rereference(sums, delta):
     return out
 
 
-def evaluate(problem: Problem, p, q, s_ref):
+def evaluate(problem: Problem, p, q, s_ref, fresh=None):
     """``(s, cost, sums)`` at gradients ``p, q``, in one pass: the projected I_max (the given
     imax for eq. 17), the cost, and the ten Gauss–Newton sums at that scale; ``s_ref`` the
-    reference scale of the pass (module docs: the cost is exact in the change of scale)."""
+    reference scale of the pass, ``fresh (N,)`` (or None) the points without one
+    (`reference_scale`; module docs: the cost is exact in the change of scale)."""
     if problem.normalized:
-        sums = gauss_newton_sums(problem, p, q, problem.imax)
+        sums = gauss_newton_sums(problem, p, q, problem.imax)[0]
         return problem.imax, jnp.maximum(0.5 * sums["ee"], 0.0), sums
-    sums = gauss_newton_sums(problem, p, q, s_ref)
+    if fresh is not None:
+        s_ref = reference_scale(problem, p, q, s_ref, fresh)
+    sums, s_ref = gauss_newton_sums(problem, p, q, s_ref)
     s = project_scale(s_ref, sums["er"], sums["rr"], scale_floor(p.dtype))
     sums = rereference(sums, s - s_ref)
     return s, jnp.maximum(0.5 * sums["ee"], 0.0), sums

@@ -146,7 +146,7 @@ def levenberg_marquardt(
     round_off = 8.0 * jnp.finfo(dtype).eps
     if trials is None:
         n_trials = 0
-    starting = ~jnp.isfinite(state.cost)  # fresh starts: see `again` below
+    starting = ~jnp.isfinite(state.cost)  # fresh starts
 
     def propose(st: LMState, a, b, c, g0, g1):
         """The damped, rotation-limited trial point, the step's normal rotation and the
@@ -170,7 +170,7 @@ def levenberg_marquardt(
         return p_t, q_t, rot * shrink, metric, gn_rot
 
     def body(it, st: LMState) -> LMState:
-        choosing = starting & (it <= n_trials + 1)  # the start is still being chosen
+        choosing = starting & (it <= n_trials)  # the start is still being chosen
         # At the float floor: nothing to improve (not while a start is chosen: the cost of a
         # candidate evaluated with another candidate's scale is only a ranking).
         done = st.done | ((st.cost <= floor) & ~choosing)
@@ -185,23 +185,20 @@ def levenberg_marquardt(
             p_t = jnp.where(forced, trials[0][j], p_t)
             q_t = jnp.where(forced, trials[1][j], q_t)
             fresh = fresh & ~forced
-        # The start chosen, evaluated once more with its own I_max as the reference: a
-        # fresh start was evaluated with reference 0 (or that of another point), where
-        # float32 loses the small sums to cancellation, and a candidate with the scale of
-        # the point before it.
-        again = (it == n_trials + 1) & starting & ~done
-        fresh = fresh & ~again
-        p_t = jnp.where(fresh | again, st.p, p_t)
-        q_t = jnp.where(fresh | again, st.q, q_t)
-        s_t, cost_t, sums_t = materialize(evaluate(problem, p_t, q_t, st.s))
+        p_t = jnp.where(fresh, st.p, p_t)
+        q_t = jnp.where(fresh, st.q, q_t)
+        # A fresh start has no scale to refer its residuals to, and a candidate's may be
+        # far from the current point's: the pass finds one
+        # (`jaxps.solver._evaluate.reference_scale`); an LM step takes the current point's.
+        s_t, cost_t, sums_t = materialize(evaluate(problem, p_t, q_t, st.s, fresh | forced))
         # Accepted: a lower cost, or one equal to it within float rounding (near the
         # minimum the cost cannot resolve the last Gauss-Newton steps; without this they are
         # rejected and the pixel stops wherever the rounding first hides the decrease).
         accept = jnp.isfinite(cost_t) & (cost_t <= st.cost + round_off * st.cost) & ~done
         accept = accept & ((cost_t < st.cost) | (step <= 1e3 * xtol)) & ~fresh & ~forced
         won = forced & jnp.isfinite(cost_t) & (cost_t < st.cost)  # a better candidate start
-        taken = accept | won | ((fresh | again) & jnp.isfinite(cost_t))
-        fresh = fresh | forced | again  # none of these counts as an iteration
+        taken = accept | won | (fresh & jnp.isfinite(cost_t))
+        fresh = fresh | forced  # neither counts as an iteration
         small = step <= xtol
         # Statistically negligible: an accepted Gauss-Newton-like step (lam < 1) below stol
         # standard deviations of the normal's direction (sigma^2 (J^T J)^-1 with
@@ -232,7 +229,7 @@ def levenberg_marquardt(
 
     # A fresh start's evaluation and the forced trials are extra iterations, not counted
     # against n_iter (and never cut short by stop_at).
-    n_extra = jnp.any(starting).astype(jnp.int32) * (n_trials + 2)
+    n_extra = jnp.any(starting).astype(jnp.int32) * (n_trials + 1)
     n_iter = n_iter + n_extra
     if stop_at is None:
         out = jax.lax.fori_loop(0, n_iter, body, state)

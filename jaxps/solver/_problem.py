@@ -209,6 +209,16 @@ class Problem(eqx.Module):
         return Problem(self.rmap, self.lights, images, sw, sw * images, imax, n_obs, brightness,
                        self.n_lights, views)
 
+    def window(self, start, size: int) -> Problem:
+        """The ``size`` pixels from ``start`` (may be traced; a slice, no gather)."""
+        def cut(x):
+            return jax.lax.dynamic_slice_in_dim(x, start, size, axis=x.ndim - 1)
+
+        return Problem(self.rmap, self.lights, cut(self.images), cut(self.sw), cut(self.wi),
+                       None if self.imax is None else cut(self.imax), cut(self.n_obs),
+                       cut(self.brightness), self.n_lights,
+                       None if self.views is None else cut(self.views))
+
     def fold(self, fn, pixel_args, init):
         """``acc = fn(acc, args, lights_b (B, 3), images_b, sw_b, wi_b (B, N))`` over the light
         blocks, from ``init`` (a tuple of ``(N,)`` accumulators); ``args`` is the tuple

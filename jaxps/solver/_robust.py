@@ -38,7 +38,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._xla import order_statistic
+from .._xla import order_statistic, row_reduce
 from ..reflectance import Lambertian
 from ._evaluate import model_rows
 from ._problem import Problem
@@ -72,8 +72,8 @@ def classify(e, usable, threshold, floor, min_keep):
 
 def lambertian_projection(problem: Problem, r, w):
     """Albedo of the Lambertian rows ``r (K, N)`` by weighted least squares on ``w``."""
-    num = jnp.sum(w * r * problem.rows(), axis=0)
-    den = jnp.sum(w * r * r, axis=0)
+    num = row_reduce(w * r * problem.rows(), jnp.add, 0.0)
+    den = row_reduce(w * r * r, jnp.add, 0.0)
     return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
 
 
