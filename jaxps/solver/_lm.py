@@ -215,6 +215,18 @@ def levenberg_marquardt(
         tiny_gain = ((st.cost - cost_t) <= ftol * st.cost) & (gn_rot <= 1e3 * xtol)
         newly = accept & (negligible | (cost_t <= floor) | (tiny_gain & (st.lam < 1.0)))
         newly = (newly | (~accept & small & ~done)) & ~fresh
+        # Converged at the trial already: an accepted Gauss-Newton-like step (lam < 1) after
+        # which the next Gauss-Newton step is statistically negligible, by the rule above
+        # (noisy pixels save the pass that would only confirm it; noise-free ones, with
+        # sigma ~ 0, are not affected).
+        a_t, b_t, c_t, h0, h1 = reduced_normal_equations(sums_t, s_t, problem.normalized)
+        det_t = a_t * c_t - b_t * b_t
+        pos_t = det_t > 0
+        inv_t = jnp.where(pos_t, 1.0 / jnp.where(pos_t, det_t, 1.0), 0.0)
+        f0, f1 = (c_t * h0 - b_t * h1) * inv_t, (a_t * h1 - b_t * h0) * inv_t
+        var_t = sigma2_factor * cost_t * (a_t + c_t) * inv_t
+        next_small = (f0 * f0 + f1 * f1) <= (stol * stol) * var_t
+        newly = newly | (accept & pos_t & next_small & (st.lam < 1.0) & ~fresh)
         lam = jnp.where(accept, jnp.maximum(st.lam * 0.3, 1e-9), jnp.minimum(st.lam * 5.0, 1e9))
         return LMState(
             p=jnp.where(taken, p_t, st.p),
