@@ -41,9 +41,15 @@ from ._exported import stored_call
 from ._noise import image_noise, noise_rows, rows_noise
 from ._observations import SHADOW_FRACTION, auto_saturation, image_peak, observations
 from ._problem import Problem
-from ._result import OUTPUT_FIELDS, SolveResult, assemble
+from ._result import (
+    HOST_OUTPUTS_MAX,
+    SolveResult,
+    assemble,
+    empty_outputs,
+    host_outputs,
+    put_outputs,
+)
 from ._start import host_table, uses_table
-from ._status import Status
 from ._stream import AbstractPixelSource, source_peak
 
 #: Smallest chunk (pixels) of a solve with the default ``chunk_size``: smaller images are
@@ -176,33 +182,6 @@ def solve_traced(rmap, lights, images, mask, imax, threshold, saturation, n_iter
                   min_lights, tuple(shape), backend, views)
 
 
-@functools.partial(jax.jit, donate_argnums=0)
-def _put(outs, idx, vals, n):
-    """Write the first ``n`` rows of each chunk output into ``outs`` (in place) at ``idx``
-    (flat pixel indices; the rest of ``idx`` is out of range and dropped)."""
-    def one(o, v):
-        flat = o.reshape((-1,) + o.shape[o.ndim - v.ndim + 1:])
-        keep = jnp.arange(v.shape[0]) < n
-        return flat.at[jnp.where(keep, idx, flat.shape[0])].set(
-            v.astype(o.dtype), mode="drop").reshape(o.shape)
-
-    return {k: one(outs[k], vals[k]) for k in outs}
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _empty_outputs(shape, dtype, n_lights=0):
-    """The outputs of an image before any chunk: zeros, status ``MASKED`` (one compiled
-    call: a dozen eager array creations each compiled a small program of their own);
-    with ``n_lights`` > 0 also ``inliers (*S, K)``."""
-    kinds = {"float": dtype, "int8": jnp.int8, "int32": jnp.int32, "bool": bool}
-    outs = {k: jnp.zeros(tuple(shape) + tail, kinds[kind])
-            for k, (tail, kind) in OUTPUT_FIELDS.items()}
-    if n_lights:
-        outs["inliers"] = jnp.zeros(tuple(shape) + (n_lights,), bool)
-    outs["status"] = jnp.full(tuple(shape), int(Status.MASKED), jnp.int8)
-    return outs
-
-
 def _pixel_sharding(devices, distributed):
     """``(sharding, n_devices)`` of a chunk's pixel axis over ``devices`` (``None``: no
     sharding; ``"all"``: every device, in a job (``distributed``) this process's own, as the
@@ -277,9 +256,14 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
         _multihost.check_same(np.concatenate([
             [k, npx, n_solve, size, float(thr), float(sat), float(noise)],
             np.asarray(lights, np.float64).ravel()]))
-    outs = None if sink is not None else \
-        _empty_outputs(tuple(shape), jnp.dtype(dtype), k if opts.robust else 0)
+    n_chunks = math.ceil(n_solve / size)
+    # One chunk of a modest image: its outputs are put together on the host.
+    on_host = sink is None and n_proc == 1 and n_chunks == 1 and npx <= HOST_OUTPUTS_MAX
+    outs = None if sink is not None or on_host else \
+        empty_outputs(tuple(shape), jnp.dtype(dtype), k if opts.robust else 0)
     if n_solve == 0:
+        if on_host:
+            outs = empty_outputs(tuple(shape), jnp.dtype(dtype), k if opts.robust else 0)
         return None if sink is not None else assemble(outs, shape, backend, imax is not None)
     fn, copts = _compiled_chunk(rmap, dtype)
     if sharding is None and n_proc == 1:  # a warm process loads it without tracing
@@ -287,7 +271,6 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
     lights = jnp.asarray(lights, dtype)
     # The start's table depends on the map and the lights only: built once per solve.
     table = jnp.asarray(host_table(rmap, lights, dtype)) if uses_table(rmap, opts.init) else None
-    n_chunks = math.ceil(n_solve / size)
     me = jax.process_index() if n_proc > 1 else 0
     shares = [_multihost.share(n_chunks, p, n_proc) for p in range(n_proc)]
     first, last = shares[me]
@@ -325,10 +308,12 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
             if pending is not None:
                 _hand_over(sink, *pending)
             pending = (sel, res, m)
+        elif on_host:
+            outs = host_outputs(shape, dtype, k if opts.robust else 0, sel, res, m)
         else:
             pos = np.full(size, npx, np.int64)
             pos[:m] = sel
-            outs = _put(outs, jnp.asarray(pos), res, m)
+            outs = put_outputs(outs, jnp.asarray(pos), res, m)
             if progress is not None:
                 jax.block_until_ready(outs["status"])  # report work done, not dispatched
         if progress is not None and (sink is None or c > first):

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ..geometry import angular_error_deg
@@ -105,3 +109,55 @@ def assemble(out: dict, shape, backend: str, normalized: bool) -> SolveResult:
         restarted=rs("restarted"), n_inliers=rs("n_inliers"), inliers=inliers,
         backend=backend, normalized=normalized,
     )
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def put_outputs(outs, idx, vals, n):
+    """Write the first ``n`` rows of each chunk output into ``outs`` (in place) at ``idx``
+    (flat pixel indices; the rest of ``idx`` is out of range and dropped)."""
+    def one(o, v):
+        flat = o.reshape((-1,) + o.shape[o.ndim - v.ndim + 1:])
+        keep = jnp.arange(v.shape[0]) < n
+        return flat.at[jnp.where(keep, idx, flat.shape[0])].set(
+            v.astype(o.dtype), mode="drop").reshape(o.shape)
+
+    return {k: one(outs[k], vals[k]) for k in outs}
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def empty_outputs(shape, dtype, n_lights=0):
+    """The outputs of an image before any chunk: zeros, status ``MASKED`` (one compiled
+    call: a dozen eager array creations each compiled a small program of their own);
+    with ``n_lights`` > 0 also ``inliers (*S, K)``."""
+    kinds = {"float": dtype, "int8": jnp.int8, "int32": jnp.int32, "bool": bool}
+    outs = {k: jnp.zeros(tuple(shape) + tail, kinds[kind])
+            for k, (tail, kind) in OUTPUT_FIELDS.items()}
+    if n_lights:
+        outs["inliers"] = jnp.zeros(tuple(shape) + (n_lights,), bool)
+    outs["status"] = jnp.full(tuple(shape), int(Status.MASKED), jnp.int8)
+    return outs
+
+
+#: Largest image (pixels) whose outputs a single-chunk solve assembles on the host (NumPy)
+#: instead of in compiled calls (`_host_outputs`).
+HOST_OUTPUTS_MAX = 1 << 20
+
+
+def host_outputs(shape, dtype, n_lights, sel, res, m):
+    """The outputs of an image solved in one chunk, assembled in NumPy: zeros and status
+    ``MASKED``, the chunk's first ``m`` rows written at the flat pixel indices ``sel``
+    (what `empty_outputs` and `put_outputs` do, without compiling them: ~0.4 s of a first
+    call)."""
+    npx = int(np.prod(shape))
+    kinds = {"float": np.dtype(dtype), "int8": np.int8, "int32": np.int32, "bool": bool}
+    fields = dict(OUTPUT_FIELDS)
+    if n_lights:
+        fields["inliers"] = ((n_lights,), "bool")
+    outs = {}
+    for name, (tail, kind) in fields.items():
+        a = np.zeros((npx,) + tail, kinds[kind])
+        if name == "status":
+            a[:] = int(Status.MASKED)
+        a[sel] = np.asarray(res[name])[:m]
+        outs[name] = jnp.asarray(a.reshape(tuple(shape) + tail))
+    return outs
