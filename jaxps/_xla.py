@@ -160,10 +160,15 @@ def rowsum(rows):
     an axis reduction of such an array single-threaded. ``B`` is a small fixed block size
     (the solver's light block), so the traced size does not depend on the number of
     lights."""
+    return _unrolled(rows, jnp.add)
+
+
+def _unrolled(rows, op):
+    """``op`` over the rows of a short ``(B, N)`` array or list, one elementwise op each."""
     n = len(rows) if isinstance(rows, (list, tuple)) else rows.shape[0]
     out = rows[0]
     for b in range(1, n):
-        out = out + rows[b]
+        out = op(out, rows[b])
     return out
 
 
@@ -175,20 +180,11 @@ def row_reduce(x, op, init):
     reduced axis (see the module table)."""
     k, n = x.shape
     if k <= 8:
-        out = x[0]
-        for b in range(1, k):
-            out = op(out, x[b])
-        return out
+        return _unrolled(x, op)
     nb = -(-k // 8)
     xb = jnp.pad(x, ((0, nb * 8 - k), (0, 0)), constant_values=init).reshape(nb, 8, n)
-
-    def body(j, acc):
-        blk = xb[j]
-        for b in range(8):
-            acc = op(acc, blk[b])
-        return acc
-
-    return jax.lax.fori_loop(0, nb, body, jnp.full((n,), init, x.dtype))
+    return jax.lax.fori_loop(0, nb, lambda j, acc: _unrolled([acc, *xb[j]], op),
+                             jnp.full((n,), init, x.dtype))
 
 
 def paired_sums(pairs):

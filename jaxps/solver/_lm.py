@@ -148,6 +148,18 @@ def levenberg_marquardt(
         n_trials = 0
     starting = ~jnp.isfinite(state.cost)  # fresh starts
 
+    def gauss_newton(a, b, c, g0, g1):
+        """The undamped step $A^{-1} g$ of $A = [[a, b], [b, c]]$ (``tiny`` for a singular
+        determinant), and the determinant."""
+        det = a * c - b * b
+        safe = jnp.where(det > 0, det, tiny)
+        return (c * g0 - b * g1) / safe, (a * g1 - b * g0) / safe, det
+
+    def variance(cost, a, c, det):
+        """$\\sigma^2\\,\\mathrm{tr}(A^{-1})$ with $\\sigma^2 = 2C/(n - P)$: the variance of
+        the gradient $g$ (0 for a singular $A$)."""
+        return sigma2_factor * cost * (a + c) / jnp.where(det > 0, det, jnp.inf)
+
     def propose(st: LMState, a, b, c, g0, g1):
         """The damped, rotation-limited trial point, the step's normal rotation and the
         bound on |dn/dg|."""
@@ -163,9 +175,7 @@ def levenberg_marquardt(
         p_t, q_t = materialize((st.p + d0 * shrink, st.q + d1 * shrink))
         # The undamped Gauss-Newton step's rotation: the distance left to the minimum
         # (the damped step is short whenever lam is large, near the minimum or not).
-        det0 = a * c - b * b
-        det0 = jnp.where(det0 > 0, det0, tiny)
-        e0, e1 = (c * g0 - b * g1) / det0, (a * g1 - b * g0) / det0
+        e0, e1, _ = gauss_newton(a, b, c, g0, g1)
         gn_rot = jnp.sqrt(e0 * e0 + e1 * e1) * metric
         return p_t, q_t, rot * shrink, metric, gn_rot
 
@@ -204,8 +214,7 @@ def levenberg_marquardt(
         # standard deviations of the normal's direction (sigma^2 (J^T J)^-1 with
         # sigma^2 = 2C/(n - P)): noisy pixels stop once they move far less than their own
         # uncertainty (noise-free ones, with sigma ~ 0, fall back to xtol).
-        det_jtj = a * c - b * b
-        var_g = sigma2_factor * st.cost * (a + c) / jnp.where(det_jtj > 0, det_jtj, jnp.inf)
+        var_g = variance(st.cost, a, c, a * c - b * b)
         negligible = small | ((step <= stol * metric * jnp.sqrt(var_g)) & (st.lam < 1.0))
         # Converged: an accepted negligible step, a cost at the float floor, or (near
         # Gauss-Newton) a relative cost decrease below ftol; or a rejected step already
@@ -220,13 +229,9 @@ def levenberg_marquardt(
         # (noisy pixels save the pass that would only confirm it; noise-free ones, with
         # sigma ~ 0, are not affected).
         a_t, b_t, c_t, h0, h1 = reduced_normal_equations(sums_t, s_t, problem.normalized)
-        det_t = a_t * c_t - b_t * b_t
-        pos_t = det_t > 0
-        inv_t = jnp.where(pos_t, 1.0 / jnp.where(pos_t, det_t, 1.0), 0.0)
-        f0, f1 = (c_t * h0 - b_t * h1) * inv_t, (a_t * h1 - b_t * h0) * inv_t
-        var_t = sigma2_factor * cost_t * (a_t + c_t) * inv_t
-        next_small = (f0 * f0 + f1 * f1) <= (stol * stol) * var_t
-        newly = newly | (accept & pos_t & next_small & (st.lam < 1.0) & ~fresh)
+        f0, f1, det_t = gauss_newton(a_t, b_t, c_t, h0, h1)
+        next_small = (f0 * f0 + f1 * f1) <= (stol * stol) * variance(cost_t, a_t, c_t, det_t)
+        newly = newly | (accept & (det_t > 0) & next_small & (st.lam < 1.0) & ~fresh)
         lam = jnp.where(accept, jnp.maximum(st.lam * 0.3, 1e-9), jnp.minimum(st.lam * 5.0, 1e9))
         return LMState(
             p=jnp.where(taken, p_t, st.p),
