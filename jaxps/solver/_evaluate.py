@@ -168,6 +168,18 @@ def reduced_normal_equations(sums, s, normalized: bool):
     return jnp.maximum(a, 0.0), b, jnp.maximum(c, 0.0), g0, g1
 
 
+def scale_slope(sums, s, f0, f1):
+    r"""The change $-c^\top\delta g$ of the projected I_max for a step $\delta g = -(f_0, f_1)$
+    of the gradient ($\partial s^*/\partial g = -c$, module docs), from the sums at the point
+    (eq. 16 only)."""
+    rr = sums["rr"]
+    pos = rr > 0
+    inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
+    cp = (s * sums["rdp"] + sums["edp"]) * inv_rr
+    cq = (s * sums["rdq"] + sums["edq"]) * inv_rr
+    return cp * f0 + cq * f1
+
+
 def full_gram(sums, s, with_scale: bool):
     r"""Entries of the Gauss–Newton matrix of the full problem: ``(a, b, c)`` of
     $[[a, b], [b, c]]$ for $(p, q)$, or with ``with_scale`` ``(a, b, c, d, e, f)`` of
