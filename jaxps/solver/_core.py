@@ -76,26 +76,36 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         jnp.full_like(t, jnp.nan) for t in start_trials)
 
     def body(j, carry):
-        packed, inl, amb, rst = carry
+        packed, inl, changed, amb, rst = carry
         first = j == 0
         prob = inlier_weights(base, base.sw, inl)
         prev = LMState.unpack(packed)
+        # A reclassification pass solves again only the pixels whose inliers changed (or
+        # that had not converged): the others keep their solution, cost and sums, which
+        # belong to the same weights (clean K = 50 data: the second pass then has almost
+        # nothing to do).
+        redo = first | changed | ~prev.done
         st0 = LMState.start(prob, prev.p, prev.q, jnp.where(first, start.s, prev.s))
+        st0 = prev.where(redo, st0)
         trials = None if nan is None else tuple(
             jnp.where(first, t, n) for t, n in zip(start_trials, nan))
         sec = None if second is None else (lambda main: second(main) & first)
-        state, alt, sel2 = solve_phases(prob, st0, active, opts, n_iter, refine_steps,
-                                        trials, sec, whole)
+        state, alt, sel2 = solve_phases(prob, st0, active & redo, opts, n_iter,
+                                        refine_steps, trials, sec, whole)
         if opts.multistart:
             state, a, r = compare(prob, state, alt, sel2, opts)
             amb, rst = jnp.where(first, a, amb), jnp.where(first, r, rst)
-        last = j == opts.robust_passes
-        new_inl = reclassify(base, base.sw, state, opts.robust_threshold, floor, min_keep)
-        return state.pack(), jnp.where(last, inl, new_inl), amb, rst
+        # The last pass keeps its inliers (no reclassification: two order statistics and
+        # a pass over the lights, ~10 % of a K = 50 robust solve).
+        new_inl = jax.lax.cond(
+            j == opts.robust_passes, lambda: inl,
+            lambda: reclassify(base, base.sw, state, opts.robust_threshold, floor, min_keep))
+        changed = row_reduce(new_inl != inl, jnp.logical_or, False)
+        return state.pack(), new_inl, changed, amb, rst
 
     none = jnp.zeros(npx, bool)
-    packed, inl, amb, rst = jax.lax.fori_loop(0, opts.robust_passes + 1, body,
-                                              (start.pack(), inl0, none, none))
+    packed, inl, _, amb, rst = jax.lax.fori_loop(
+        0, opts.robust_passes + 1, body, (start.pack(), inl0, ~none, none, none))
     return inlier_weights(base, base.sw, inl), LMState.unpack(packed), amb, rst, inl
 
 

@@ -62,7 +62,7 @@ def classify(e, usable, threshold, floor, min_keep):
     ``threshold`` $c$ and ``floor (N,)``, keeping at least ``min_keep`` per pixel (the
     smallest residuals; all usable ones if fewer)."""
     a = jnp.abs(e)
-    n = jnp.sum(usable, axis=0)
+    n = row_reduce(usable.astype(jnp.int32), jnp.add, 0)
     med = order_statistic(a, usable, jnp.maximum((n + 1) // 2, 1))  # the median (upper)
     sigma = jnp.maximum(1.4826 * med, floor)
     keep = order_statistic(a, usable, jnp.minimum(n, min_keep))
@@ -92,7 +92,7 @@ def robust_start(problem: Problem, threshold, floor, min_keep, start_fn):
         p, q, w = carry
         e = residual(p, q, w)
         w = jnp.where(usable, 1.0 / jnp.maximum(jnp.abs(e), floor), 0.0)
-        w = w / jnp.maximum(jnp.max(w, axis=0), 1e-30)  # scale-free weights in [0, 1]
+        w = w / jnp.maximum(row_reduce(w, jnp.maximum, 0.0), 1e-30)  # scale-free, in [0, 1]
         p, q = start_fn(problem.with_weights(problem.blocks(_padded(jnp.sqrt(w), problem))))
         return p, q, w
 
