@@ -1,7 +1,8 @@
 r"""The passes of the solve, in compacted blocks, with one compiled LM loop.
 
 A vmapped ``while_loop`` runs every pixel until the slowest one converges. Here the pixels
-are solved in blocks of ``S`` (an eighth of the chunk, `block_size`), in phases:
+are solved in blocks of ``S`` (an eighth of the chunk, at most `MAX_BLOCK`; `block_size`), in
+phases:
 
 0. every active pixel, from its start, until at most an eighth of its block is still
    iterating (``n_iter`` iterations at most);
@@ -35,10 +36,19 @@ from ._options import SolverOptions
 from ._problem import Problem
 
 
+#: The largest block of the passes. The compacted passes of the stragglers and of the second
+#: starts run full blocks for a handful of pixels, so the block bounds their cost: with 1 %
+#: noise a few pixels take 20–48 iterations. Measured (eq. 12, 65 536 px, best of 7, blocks
+#: of 8192 → 2048): K = 8 136 → 90–96 ms with 1 % noise, 70 → 70–77 ms noise-free; K = 96
+#: 463 → 390 ms with 1 % noise, 415 → 441 ms noise-free. Smaller blocks lose to the fixed
+#: cost of an iteration's ~170 kernels (K = 96, 16 384 px: 1024 px +5 %, 512 px +34 %).
+MAX_BLOCK = 2048
+
+
 def block_size(npx: int) -> int:
     """Pixels per block of the passes: an eighth of the chunk, a multiple of 8, at least 64
-    (the whole chunk when it has fewer than 64 pixels)."""
-    return max(64, -(-(npx // 8) // 8) * 8) if npx > 64 else npx
+    (the whole chunk when it has fewer than 64 pixels) and at most `MAX_BLOCK`."""
+    return min(max(64, -(-(npx // 8) // 8) * 8), MAX_BLOCK) if npx > 64 else npx
 
 
 def run_pass(problem: Problem, state: LMState, opts: SolverOptions, n_iter, stop_at=None,

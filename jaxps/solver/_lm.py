@@ -225,29 +225,17 @@ def levenberg_marquardt(
         newly = accept & (negligible | (cost_t <= floor) | (tiny_gain & (st.lam < 1.0)))
         newly = (newly | (~accept & small & ~done)) & ~fresh
         # Converged at the trial already: an accepted Gauss-Newton-like step (lam < 1) after
-        # which the next Gauss-Newton step $f$ (from the trial's sums, known) is negligible:
+        # which the next Gauss-Newton step (from the trial's sums, known) is negligible:
         # statistically, by the rule above (noisy pixels save the pass that would only
-        # confirm it), or below ``xtol`` radians (noise-free ones). In the second case $f$
-        # itself is taken, unverified (it moves the normal by less than ``xtol``), with the
-        # scale moved along, $\delta s = -c^\top \delta g$: the accuracy of one more
-        # iteration without its pass (K = 8 and 96, noise-free: mean iterations 2.2 -> 1.3,
-        # median error 4.7e-6° -> 4.0e-6°, p99.9 6.9e-5° -> 5.4e-5°; before, without taking
-        # $f$, the early stop alone left a median of 2.7e-4°).
+        # confirm it), or below ``xtol`` radians (noise-free ones; that step is then taken
+        # after the loop, `polish`).
         a_t, b_t, c_t, h0, h1 = reduced_normal_equations(sums_t, s_t, problem.normalized)
         f0, f1, det_t = gauss_newton(a_t, b_t, c_t, h0, h1)
-        ahead = accept & (det_t > 0) & (st.lam < 1.0) & ~fresh
         next_sq = f0 * f0 + f1 * f1
         metric_t = 1.0 / (1.0 + p_t * p_t + q_t * q_t)  # squared bound on |dn/dg| at the trial
-        polish = ahead & (next_sq * metric_t <= xtol * xtol)
-        next_small = next_sq <= (stol * stol) * variance(cost_t, a_t, c_t, det_t)
-        newly = newly | (ahead & next_small) | polish
-        p_t = jnp.where(polish, p_t - f0, p_t)
-        q_t = jnp.where(polish, q_t - f1, q_t)
-        # Its cost is the Gauss-Newton model's, C - h^T f / 2 (the residual of a noise-free
-        # pixel would otherwise be the trial's, not the solution's, and fail the fit test).
-        cost_t = jnp.where(polish, jnp.maximum(cost_t - 0.5 * (h0 * f0 + h1 * f1), 0.0), cost_t)
-        if not problem.normalized:
-            s_t = jnp.where(polish, s_t + scale_slope(sums_t, s_t, f0, f1), s_t)
+        next_small = (next_sq <= (stol * stol) * variance(cost_t, a_t, c_t, det_t)) | (
+            next_sq * metric_t <= xtol * xtol)
+        newly = newly | (accept & (det_t > 0) & next_small & (st.lam < 1.0) & ~fresh)
         lam = jnp.where(accept, jnp.maximum(st.lam * 0.3, 1e-9), jnp.minimum(st.lam * 5.0, 1e9))
         return LMState(
             p=jnp.where(taken, p_t, st.p),
@@ -274,4 +262,29 @@ def levenberg_marquardt(
             return (it < n_iter) & ((jnp.sum(~st.done) > stop_at) | (it < n_extra))
 
         _, out = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body(c[0], c[1])), (0, state))
-    return eqx.tree_at(lambda st: st.done, out, out.done | (out.cost <= floor))
+    out = eqx.tree_at(lambda st: st.done, out, out.done | (out.cost <= floor))
+    return polish(problem, out, out.done & ~state.done, xtol)
+
+
+def polish(problem: Problem, st: LMState, newly, xtol) -> LMState:
+    r"""The last Gauss–Newton step $f = A^{-1}h$ from the sums at the final point, taken
+    where the pixels converged in this call (``newly (N,)``) and it rotates the normal by
+    less than ``xtol`` radians: unverified, with the scale moved along
+    ($\delta s = -c^\top\delta g$) and the cost that of the Gauss–Newton model,
+    $C - h^\top f/2$. The accuracy of one more iteration without its pass: with the
+    look-ahead stop above, noise-free mean iterations went 2.2 -> 1.3 at K = 8 and 96 and the
+    median error 4.7e-6° -> 4.0e-6° (without the step the early stop left 2.7e-4°). Once
+    per call, not per iteration (per iteration it cost ~8 % of a 1 %-noise solve, K = 8)."""
+    a, b, c, h0, h1 = reduced_normal_equations(st.sums, st.s, problem.normalized)
+    det = a * c - b * b
+    safe = jnp.where(det > 0, det, 1.0)
+    f0, f1 = (c * h0 - b * h1) / safe, (a * h1 - b * h0) / safe
+    metric2 = 1.0 / (1.0 + st.p * st.p + st.q * st.q)
+    take = newly & (det > 0) & jnp.isfinite(st.cost) & (
+        (f0 * f0 + f1 * f1) * metric2 <= xtol * xtol)
+    s = st.s
+    if not problem.normalized:
+        s = jnp.where(take, s + scale_slope(st.sums, s, f0, f1), s)
+    cost = jnp.where(take, jnp.maximum(st.cost - 0.5 * (h0 * f0 + h1 * f1), 0.0), st.cost)
+    return LMState(jnp.where(take, st.p - f0, st.p), jnp.where(take, st.q - f1, st.q), s, cost,
+                   st.lam, st.done, st.iters, st.sums)
