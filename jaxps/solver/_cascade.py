@@ -35,7 +35,6 @@ from ._lm import LMState, levenberg_marquardt
 from ._options import SolverOptions
 from ._problem import Problem
 
-
 #: The largest block of the passes. The compacted passes of the stragglers and of the second
 #: starts run full blocks for a handful of pixels, so the block bounds their cost: with 1 %
 #: noise a few pixels take 20–48 iterations. Measured (eq. 12, 65 536 px, best of 7, blocks

@@ -21,9 +21,11 @@ code for every pixel, carrying one [`LMState`][]:
 
 A pixel is *converged* once an accepted step moves the normal by less than ``xtol`` radians
 or (near Gauss–Newton) by less than ``stol`` of its own standard deviation, or its cost is
-below the float floor, or its relative cost decrease is below ``ftol``; converged pixels are
-frozen. The loop runs ``n_iter`` iterations, or stops as soon as at most ``stop_at`` pixels
-are unconverged (the cascade hands those on to compacted passes).
+below the float floor, or its relative cost decrease is below ``ftol``, or (looking ahead) the
+next Gauss–Newton step from the accepted point is that small; converged pixels are frozen,
+and after the loop those converged in it take their last Gauss–Newton step when it is below
+``xtol`` (`polish`). The loop runs ``n_iter`` iterations, or stops as soon as at most
+``stop_at`` pixels are unconverged (the cascade hands those on to compacted passes).
 """
 
 from __future__ import annotations
