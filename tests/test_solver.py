@@ -521,8 +521,10 @@ def test_alternative_starts_match_the_angle_formula():
     zen = np.concatenate([rng.uniform(0.0, np.deg2rad(80.0), 200), [0.0, np.deg2rad(74.0)]])
     azi = np.concatenate([rng.uniform(-np.pi, np.pi, 200), [0.0, 1.0]])
     p, q = -np.tan(zen) * np.cos(azi), -np.tan(zen) * np.sin(azi)
-    cands = _multistart.alternative_starts(jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32))
-    assert len(cands) == 11
+    cp_all, cq_all = _multistart.alternative_starts(jnp.asarray(p, jnp.float32),
+                                                    jnp.asarray(q, jnp.float32))
+    assert cp_all.shape == cq_all.shape == (11, p.size)
+    cands = list(zip(cp_all, cq_all))
     for (cp, cq), off in zip(cands[:6], (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0)):
         t = np.tan(np.clip(zen + np.deg2rad(off), 0.0, np.deg2rad(75.0)))
         az = np.where(zen > 0, azi, 0.0)

@@ -13,7 +13,8 @@ usable observation more than unknowns (the other lights shadowed: a wrong normal
 as exactly as the right one; measured: a 73° wrong pixel with 4 of 8 lights lit passed
 every residual test), or a cost ten times the image's typical cost both per observation
 and relative to the pixel's brightness (the local minima of sharp lobes misfit
-systematically; noise alone does not put a pixel above both). Typical = a subsampled median (`jaxps._xla.subsampled_nanmedian`).
+systematically; noise alone does not put a pixel above both). Typical = a subsampled median
+(`jaxps._xla.subsampled_nanmedian`).
 """
 
 from __future__ import annotations
@@ -32,40 +33,52 @@ def _dot3(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def alternative_starts(p, q):
-    r"""Alternative starting gradients around the solutions ``p, q (N,)``: a list of 11
-    ``(p, q)`` pairs.
+#: The zenith offsets of the alternative starts, degrees.
+ZENITH_OFFSETS_DEG = (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0)
+#: The azimuths of the fixed alternative starts at zenith 45°, degrees.
+FIXED_AZIMUTHS_DEG = (0.0, 90.0, 180.0, 270.0)
 
-    Same azimuth with the zenith moved by ±10°, ±20°, ±30° (clipped to [0°, 75°]), and five
-    fixed directions (zenith 45° at azimuths 0°, 90°, 180°, 270°, and the camera axis).
-    Written without inverse trigonometric functions: $|g| = \tan\theta$ and
+
+def alternative_starts(p, q):
+    r"""Alternative starting gradients around the solutions ``p, q (N,)``: ``(cp, cq)``, each
+    ``(11, N)``, one candidate per row.
+
+    Rows 0–5: same azimuth with the zenith moved by ``ZENITH_OFFSETS_DEG`` (±10°, ±20°, ±30°,
+    clipped to [0°, 75°]); rows 6–10: five fixed directions (zenith 45° at azimuths 0°, 90°,
+    180°, 270°, and the camera axis). Written without inverse trigonometric functions:
+    $|g| = \tan\theta$ and
     $\tan(\theta + \delta) = (\tan\theta + \tan\delta)/(1 - \tan\theta\tan\delta)$
-    (XLA:CPU's vectorised ``atan`` crashed when compiled with 512-bit vectors).
+    (XLA:CPU's vectorised ``atan`` crashed when compiled with 512-bit vectors). The rows are
+    computed as ``(6, N)`` and ``(5, N)`` arrays, not one array per candidate (42 of the
+    chunk's 346 kernels were these candidates, each compiled on its own).
     """
+    dtype = p.dtype
     t = jnp.sqrt(p * p + q * q)  # tan(zenith)
     pos = t > 0
     inv_t = jnp.where(pos, 1.0 / jnp.where(pos, t, 1.0), 0.0)
     # Unit vector along g (the normal's azimuth + 180°); azimuth 0 at the camera axis.
     up, uq = jnp.where(pos, p * inv_t, -1.0), q * inv_t
     t_max = np.tan(np.deg2rad(75.0))
-    out = []
-    for off in (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0):
-        td = np.tan(np.deg2rad(off))
-        # θ + δ clipped to [0°, 75°]: below 0 where tan θ < -tan δ, above 75° where
-        # θ > 75° - δ (never for δ ≤ -15°, as θ < 90°).
-        tn = (t + td) / jnp.maximum(1.0 - t * td, 1e-30)
-        if off < 0:
-            tn = jnp.where(t <= -td, 0.0, tn)
-        if 75.0 - off < 90.0:
-            tn = jnp.where(t >= np.tan(np.deg2rad(75.0 - off)), t_max, tn)
-        tn = jnp.clip(tn, 0.0, t_max)
-        out.append((tn * up, tn * uq))
+    off = np.asarray(ZENITH_OFFSETS_DEG)
+    td = jnp.asarray(np.tan(np.deg2rad(off)), dtype)[:, None]
+    # θ + δ clipped to [0°, 75°]: below 0 where tan θ < -tan δ (δ < 0), above 75° where
+    # θ > 75° - δ (never for δ ≤ -15°, as θ < 90°).
+    low = jnp.asarray(np.where(off < 0, -np.tan(np.deg2rad(off)), -np.inf), dtype)[:, None]
+    high = jnp.asarray(np.where(75.0 - off < 90.0, np.tan(np.deg2rad(np.minimum(75.0 - off, 89.0))),
+                                np.inf), dtype)[:, None]
+    tt = t[None, :]
+    tn = (tt + td) / jnp.maximum(1.0 - tt * td, 1e-30)
+    tn = jnp.where(tt <= low, 0.0, tn)
+    tn = jnp.where(tt >= high, t_max, tn)
+    tn = jnp.clip(tn, 0.0, t_max)
     tf = np.tan(np.deg2rad(45.0))
-    for az in (0.0, 90.0, 180.0, 270.0):
-        cp, sp = -tf * np.cos(np.deg2rad(az)), -tf * np.sin(np.deg2rad(az))
-        out.append((jnp.full_like(p, cp), jnp.full_like(p, sp)))
-    out.append((jnp.zeros_like(p), jnp.zeros_like(p)))
-    return out
+    az = np.deg2rad(np.asarray(FIXED_AZIMUTHS_DEG))
+    fixed_p = np.concatenate([-tf * np.cos(az), [0.0]])[:, None]
+    fixed_q = np.concatenate([-tf * np.sin(az), [0.0]])[:, None]
+    ones = jnp.ones((1, p.shape[0]), dtype)
+    cp = jnp.concatenate([tn * up[None, :], jnp.asarray(fixed_p, dtype) * ones])
+    cq = jnp.concatenate([tn * uq[None, :], jnp.asarray(fixed_q, dtype) * ones])
+    return cp, cq
 
 
 #: Candidates of a second start beyond the first (which is the LM state's own point).
@@ -92,13 +105,10 @@ def alternative_trials(first: LMState, min_angle_deg: float, few=None):
     min_cos = np.cos(np.deg2rad(min_angle_deg))
     if few is not None:
         min_cos = jnp.where(few, np.cos(np.deg2rad(FEW_MIN_ANGLE_DEG)), min_cos)
-    out = []
-    for cp, cq in alternative_starts(first.p, first.q):
-        far = _dot3(normal_from_gradient(cp, cq), n1) < min_cos
-        out.append((jnp.where(far, cp, jnp.nan), jnp.where(far, cq, jnp.nan)))
-    tp = jnp.stack([c[0] for c in out[1:]])
-    tq = jnp.stack([c[1] for c in out[1:]])
-    return out[0][0], out[0][1], tp, tq
+    cp, cq = alternative_starts(first.p, first.q)  # (11, N)
+    far = _dot3(normal_from_gradient(cp, cq), tuple(c[None, :] for c in n1)) < min_cos
+    cp, cq = jnp.where(far, cp, jnp.nan), jnp.where(far, cq, jnp.nan)
+    return cp[0], cq[0], cp[1:], cq[1:]
 
 
 def whole_chunk(problem: Problem, opts: SolverOptions) -> bool:
