@@ -49,8 +49,8 @@ def alternative_starts(p, q):
     $|g| = \tan\theta$ and
     $\tan(\theta + \delta) = (\tan\theta + \tan\delta)/(1 - \tan\theta\tan\delta)$
     (XLA:CPU's vectorised ``atan`` crashed when compiled with 512-bit vectors). The rows are
-    computed as ``(6, N)`` and ``(5, N)`` arrays, not one array per candidate (42 of the
-    chunk's 346 kernels were these candidates, each compiled on its own).
+    computed as ``(6, N)`` and ``(5, N)`` arrays, not one array per candidate (37 of the
+    chunk's 350 kernels went with that, K = 8: ~0.4 s of the first call's compile).
     """
     dtype = p.dtype
     t = jnp.sqrt(p * p + q * q)  # tan(zenith)
