@@ -156,10 +156,7 @@ def reduced_normal_equations(sums, s, normalized: bool):
         return s2 * sums["dpdp"], s2 * sums["dpdq"], s2 * sums["dqdq"], s * sums["edp"], \
             s * sums["edq"]
     rr = sums["rr"]
-    pos = rr > 0
-    inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
-    cp = (s * sums["rdp"] + sums["edp"]) * inv_rr
-    cq = (s * sums["rdq"] + sums["edq"]) * inv_rr
+    cp, cq = projection_slopes(sums, s)
     a = s2 * sums["dpdp"] - 2.0 * s * cp * sums["rdp"] + cp * cp * rr
     b = s2 * sums["dpdq"] - s * (cp * sums["rdq"] + cq * sums["rdp"]) + cp * cq * rr
     c = s2 * sums["dqdq"] - 2.0 * s * cq * sums["rdq"] + cq * cq * rr
@@ -168,15 +165,20 @@ def reduced_normal_equations(sums, s, normalized: bool):
     return jnp.maximum(a, 0.0), b, jnp.maximum(c, 0.0), g0, g1
 
 
+def projection_slopes(sums, s):
+    r"""$c = (s R^\top D + e^\top D)/R^\top R$ (module docs; 0 where $R^\top R = 0$) from the
+    sums at the point: ``(c_p, c_q)``, each ``(N,)`` (eq. 16)."""
+    rr = sums["rr"]
+    pos = rr > 0
+    inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
+    return (s * sums["rdp"] + sums["edp"]) * inv_rr, (s * sums["rdq"] + sums["edq"]) * inv_rr
+
+
 def scale_slope(sums, s, f0, f1):
     r"""The change $-c^\top\delta g$ of the projected I_max for a step $\delta g = -(f_0, f_1)$
     of the gradient ($\partial s^*/\partial g = -c$, module docs), from the sums at the point
     (eq. 16 only)."""
-    rr = sums["rr"]
-    pos = rr > 0
-    inv_rr = jnp.where(pos, 1.0 / jnp.where(pos, rr, 1.0), 0.0)
-    cp = (s * sums["rdp"] + sums["edp"]) * inv_rr
-    cq = (s * sums["rdq"] + sums["edq"]) * inv_rr
+    cp, cq = projection_slopes(sums, s)
     return cp * f0 + cq * f1
 
 

@@ -105,6 +105,14 @@ class LMState(eqx.Module):
         return jax.tree_util.tree_map(lambda a, b: jnp.where(take, b, a), self, other)
 
 
+def gauss_newton(a, b, c, g0, g1):
+    """The undamped step $A^{-1} g$ of $A = [[a, b], [b, c]]$ (the smallest normal float
+    for a singular determinant), and the determinant."""
+    det = a * c - b * b
+    safe = jnp.where(det > 0, det, jnp.finfo(det.dtype).tiny)
+    return (c * g0 - b * g1) / safe, (a * g1 - b * g0) / safe, det
+
+
 def levenberg_marquardt(
     problem: Problem,
     state: LMState,
@@ -149,13 +157,6 @@ def levenberg_marquardt(
     if trials is None:
         n_trials = 0
     starting = ~jnp.isfinite(state.cost)  # fresh starts
-
-    def gauss_newton(a, b, c, g0, g1):
-        """The undamped step $A^{-1} g$ of $A = [[a, b], [b, c]]$ (``tiny`` for a singular
-        determinant), and the determinant."""
-        det = a * c - b * b
-        safe = jnp.where(det > 0, det, tiny)
-        return (c * g0 - b * g1) / safe, (a * g1 - b * g0) / safe, det
 
     def variance(cost, a, c, det):
         """$\\sigma^2\\,\\mathrm{tr}(A^{-1})$ with $\\sigma^2 = 2C/(n - P)$: the variance of
@@ -278,9 +279,7 @@ def polish(problem: Problem, st: LMState, newly, xtol) -> LMState:
     median error 4.7e-6° -> 4.0e-6° (without the step the early stop left 2.7e-4°). Once
     per call, not per iteration (per iteration it cost ~8 % of a 1 %-noise solve, K = 8)."""
     a, b, c, h0, h1 = reduced_normal_equations(st.sums, st.s, problem.normalized)
-    det = a * c - b * b
-    safe = jnp.where(det > 0, det, 1.0)
-    f0, f1 = (c * h0 - b * h1) / safe, (a * h1 - b * h0) / safe
+    f0, f1, det = gauss_newton(a, b, c, h0, h1)
     metric2 = 1.0 / (1.0 + st.p * st.p + st.q * st.q)
     take = newly & (det > 0) & jnp.isfinite(st.cost) & (
         (f0 * f0 + f1 * f1) * metric2 <= xtol * xtol)
