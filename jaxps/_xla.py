@@ -1,8 +1,10 @@
 r"""Workarounds for XLA:CPU, each with what it works around and what it was measured to gain.
 
 Everything here computes exactly what the plain JAX expression would; only the way XLA:CPU
-lowers it changes. All measurements: the 2-core AVX-512 CPU of this project, float32,
-eq. (12), K = 8 lights, 65 536 px (PERFORMANCE-NOTES.md).
+lowers it changes. Measurements: a 2-core CPU, float32, eq. (12), K = 8 lights, 65 536 px
+(PERFORMANCE-NOTES.md); most were taken on an AVX-512 host. On an AVX2-only host (the
+project's later VM: XLA emits 8-wide float vectors whatever the preference) the 512-bit
+row below gains nothing (measured); the other rows were not all measured again there.
 
 | workaround | what XLA:CPU does without it | gain |
 |---|---|---|

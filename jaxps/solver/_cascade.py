@@ -83,6 +83,28 @@ def for_blocks(sel, size: int, carry, fn):
     return jax.lax.fori_loop(0, n_blocks, body, carry)
 
 
+def _gather_columns(states, which, gi):
+    """``states[which, :, gi]`` as ``(F, S)`` (see `_scatter_columns`)."""
+    at = jnp.stack([jnp.full(gi.shape, which, gi.dtype), gi], axis=1)  # (S, 2)
+    dims = jax.lax.GatherDimensionNumbers(
+        offset_dims=(0,), collapsed_slice_dims=(0, 2), start_index_map=(0, 2))
+    return jax.lax.gather(states, at, dims, (1, states.shape[1], 1), indices_are_sorted=True,
+                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+
+
+def _scatter_columns(states, which, idx, cols):
+    """``states (2, F, N)`` with ``states[which, :, idx] = cols (F, S)`` (indices ``N`` are
+    dropped), written without transposing ``cols``: numpy-style indexing would scatter an
+    ``(S, F)`` update, and the transposes it needs (with the gather's) were the two most
+    expensive kernels of a block (~0.14 ms of ~0.6 ms, K = 8, 2048 px, profiled)."""
+    at = jnp.stack([jnp.full(idx.shape, which, idx.dtype), idx], axis=1)  # (S, 2)
+    dims = jax.lax.ScatterDimensionNumbers(
+        update_window_dims=(0,), inserted_window_dims=(0, 2),
+        scatter_dims_to_operand_dims=(0, 2))
+    return jax.lax.scatter(states, at, cols, dims, indices_are_sorted=True,
+                           unique_indices=True, mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
+
+
 def empty_state(like: LMState) -> LMState:
     """A state of the same shape with no solution (infinite cost)."""
     return LMState.empty(like.p.shape[0], like.p.dtype)
@@ -158,7 +180,7 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
                 f = states.shape[1]
                 return jax.lax.cond(
                     run, lambda: jax.lax.dynamic_slice(states, (which, zero, lo), (1, f, size))[0],
-                    lambda: states[which, :, gi].T)
+                    lambda: _gather_columns(states, which, gi))
 
             src = get_state((phase == 3).astype(jnp.int32))
             src, trials, n_trials = trials_of(phase, get, LMState.unpack(src))
@@ -181,7 +203,7 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
             new = jnp.where(take, new, get_state(which))
             states = jax.lax.cond(
                 run, lambda: jax.lax.dynamic_update_slice(states, new[None], (which, zero, lo)),
-                lambda: states.at[which, :, idx].set(new.T, mode="drop"))
+                lambda: _scatter_columns(states, which, idx, new))
             return states, sel2
 
         return fn
