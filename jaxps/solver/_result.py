@@ -154,7 +154,15 @@ def host_outputs(shape, dtype, n_lights, sel, res, m):
     if n_lights:
         fields["inliers"] = ((n_lights,), "bool")
     outs = {}
+    # ``sel`` holds increasing pixel indices (a range, or a mask's flatnonzero), so when it
+    # has every pixel it is the identity: the rows are taken as they are (no zeros and no
+    # scatter; K = 8, 65 536 px: 9.0 -> 2.9 ms of a ~60 ms solve).
+    whole = m == npx
     for name, (tail, kind) in fields.items():
+        if whole:
+            a = np.asarray(res[name])[:m].astype(kinds[kind], copy=False)
+            outs[name] = jnp.asarray(a.reshape(tuple(shape) + tail))
+            continue
         a = np.zeros((npx,) + tail, kinds[kind])
         if name == "status":
             a[:] = int(Status.MASKED)
