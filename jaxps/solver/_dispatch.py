@@ -279,11 +279,15 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
         lo, hi = c * size, min((c + 1) * size, n_solve)
         sel = np.arange(lo, hi) if idx is None else idx[lo:hi]
         m = hi - lo
-        block = np.zeros((k, size), dtype)
-        if isinstance(images, AbstractPixelSource):
-            block[:, :m] = images.gather(sel)
+        if m == size and idx is None and isinstance(images, np.ndarray) \
+                and images.dtype == dtype:  # the images themselves (no padded copy)
+            block = np.ascontiguousarray(images[:, lo:hi])
         else:
-            block[:, :m] = images[:, lo:hi] if idx is None else images[:, sel]
+            block = np.zeros((k, size), dtype)
+            if isinstance(images, AbstractPixelSource):
+                block[:, :m] = images.gather(sel)
+            else:
+                block[:, :m] = images[:, lo:hi] if idx is None else images[:, sel]
         valid = np.zeros(size, bool)
         valid[:m] = True
         im_c = None

@@ -98,11 +98,12 @@ def assemble(out: dict, shape, backend: str, normalized: bool) -> SolveResult:
         return v if v.shape == shape + tail else v.reshape(shape + tail)
 
     status = rs("status")
+    ok = out["ok"].reshape(shape) if "ok" in out else status == int(Status.CONVERGED)
     inliers = out.get("inliers")
     if inliers is not None:
         inliers = jnp.moveaxis(inliers.reshape(shape + inliers.shape[-1:]), -1, 0)
     return SolveResult(
-        normals=rs("normals"), imax=rs("imax"), ok=status == int(Status.CONVERGED),
+        normals=rs("normals"), imax=rs("imax"), ok=ok,
         status=status, residual=rs("residual"), n_used=rs("n_used"),
         iterations=rs("iterations"), normal_std_deg=rs("normal_std_deg"),
         imax_std=rs("imax_std"), identifiability=rs("identifiability"),
@@ -162,6 +163,8 @@ def host_outputs(shape, dtype, n_lights, sel, res, m):
         if whole:
             a = np.asarray(res[name])[:m].astype(kinds[kind], copy=False)
             outs[name] = jnp.asarray(a.reshape(tuple(shape) + tail))
+            if name == "status":  # `ok`, on the host (an eager comparison: ~1-3 ms)
+                outs["ok"] = jnp.asarray(a.reshape(tuple(shape)) == int(Status.CONVERGED))
             continue
         a = np.zeros((npx,) + tail, kinds[kind])
         if name == "status":
