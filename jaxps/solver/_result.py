@@ -162,13 +162,13 @@ def host_outputs(shape, dtype, n_lights, sel, res, m):
     for name, (tail, kind) in fields.items():
         if whole:
             a = np.asarray(res[name])[:m].astype(kinds[kind], copy=False)
-            outs[name] = jnp.asarray(a.reshape(tuple(shape) + tail))
-            if name == "status":  # `ok`, on the host (an eager comparison: ~1-3 ms)
-                outs["ok"] = jnp.asarray(a.reshape(tuple(shape)) == int(Status.CONVERGED))
-            continue
-        a = np.zeros((npx,) + tail, kinds[kind])
-        if name == "status":
-            a[:] = int(Status.MASKED)
-        a[sel] = np.asarray(res[name])[:m]
-        outs[name] = jnp.asarray(a.reshape(tuple(shape) + tail))
-    return outs
+        else:
+            a = np.zeros((npx,) + tail, kinds[kind])
+            if name == "status":
+                a[:] = int(Status.MASKED)
+            a[sel] = np.asarray(res[name])[:m]
+        outs[name] = a.reshape(tuple(shape) + tail)
+    # `ok` on the host too (an eager comparison costs ~1-3 ms), and one transfer of all the
+    # arrays (one `jnp.asarray` each: 2.5 -> 1.6 ms for the twelve of 65 536 px).
+    outs["ok"] = outs["status"] == int(Status.CONVERGED)
+    return jax.device_put(outs)
