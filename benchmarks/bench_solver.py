@@ -127,13 +127,43 @@ def normal_of(x):
     return jnp.stack([-p * inv, -q * inv, inv])
 
 
+def residual_of(rmap, lights):
+    """The residual ``x = (p, q, I_max), obs (K,) -> (K,)`` of one pixel (eq. 16)."""
+    import jax
+
+    def residual(x, obs):
+        n = normal_of(x)
+        return x[2] * jax.vmap(lambda light: rmap(light, n))(lights) - obs
+
+    return residual
+
+
+def optimistix_batch(rmap, lights):
+    """The baseline: ``jax.jit(jax.vmap(optimistix.least_squares(LevenbergMarquardt)))``
+    over pixels, ``(x0 (P, 3), obs (P, K)) -> x (P, 3)``."""
+    import jax
+    import optimistix as optx
+
+    residual = residual_of(rmap, lights)
+    solver = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)
+
+    @jax.jit
+    def optx_batch(x0, obs):
+        def one(x0, obs):
+            return optx.least_squares(residual, solver, x0, args=obs, max_steps=100,
+                                      throw=False).value
+
+        return jax.vmap(one)(x0, obs)
+
+    return optx_batch
+
+
 def run_case(k, side, noise, args):
     import warnings
 
     import jax
     import jax.numpy as jnp
     import numpy as np
-    import optimistix as optx
 
     import jaxps
     from jaxps import reflectance as rf
@@ -167,21 +197,11 @@ def run_case(k, side, noise, args):
     x0_all = jnp.stack([-lam.normals[:, 0] / nz, -lam.normals[:, 1] / nz, jnp.maximum(lam.albedo, 1e-3)], 1)
     x0_all = jnp.where(lam.ok[:, None], x0_all, jnp.array([0.0, 0.0, 1.0]))
 
-    def residual(x, obs):
-        n = normal_of(x)
-        return x[2] * jax.vmap(lambda light: rmap(light, n))(lights) - obs
-
+    residual = residual_of(rmap, lights)
     sub = np.random.default_rng(0).choice(npx, size=min(args.subset, npx), replace=False)
     im_sub = jnp.asarray(images[:, sub].T)
     x0_sub = x0_all[sub]
-    solver = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)
-
-    @jax.jit
-    def optx_batch(x0, obs):
-        def one(x0, obs):
-            return optx.least_squares(residual, solver, x0, args=obs, max_steps=100, throw=False).value
-
-        return jax.vmap(one)(x0, obs)
+    optx_batch = optimistix_batch(rmap, lights)
 
     fns = dict(jfns)
     fns["lambertian LS"] = lambda: jaxps.lambertian_ls(images, lights)
