@@ -172,11 +172,13 @@ def _fmt(x, spec=".3f") -> str:
 # jaxps solve
 
 
-def _load_folder(args, open_stack=None):
+def _load_folder(args, open_stack=None, with_saturated=False):
     """Images, lights, mask and ground truth from a DiLiGenT folder or a plain image folder.
 
     ``open_stack(path)``: instead of `jaxps.io.load_images`, e.g. `jaxps.io.open_stack` (a
-    stack read by row bands; the radiometric steps then apply band by band)."""
+    stack read by row bands; the radiometric steps then apply band by band).
+    ``with_saturated``: also return the saturated observations found in the stack as read
+    (``(K, H, W[, C])`` bool or ``None``; `jaxps.io.Dataset.saturated`), in memory only."""
     import numpy as np
 
     from .io import (
@@ -188,6 +190,7 @@ def _load_folder(args, open_stack=None):
         load_lights,
         read_image,
     )
+    from .solver._observations import raw_saturation
 
     d = Path(args.data)
     if not d.exists():
@@ -195,7 +198,7 @@ def _load_folder(args, open_stack=None):
     if d.is_dir() and (d / "filenames.txt").exists():
         ds = load_diligent(d, linearize=args.gamma, grey=args.grey, intrinsics=args.intrinsics)
         images, lights, mask, gt = ds.images, ds.lights, ds.mask, ds.normals_gt
-        camera = ds.camera
+        camera, saturated = ds.camera, ds.saturated
         layout = "DiLiGenT"
         if args.lights is not None:
             lf = load_lights(args.lights)
@@ -229,6 +232,8 @@ def _load_folder(args, open_stack=None):
                 f"has {len(lights)} lights for {len(images)} images in {d}",
                 "give one light per image, in the images' order",
             )
+        # before linearising and dividing, which hide the clipped sensor values' plateau
+        saturated = raw_saturation(images, len(images)) if open_stack is None else None
         if args.gamma is not None:
             images = _per_pixel(images, lambda a, i: linearize(a, gamma=float(args.gamma)))
         if lf.intensities is not None:
@@ -238,6 +243,7 @@ def _load_folder(args, open_stack=None):
             from .io import to_grey
 
             images = _per_pixel(images, lambda a, i: to_grey(a), grey=True)
+            saturated = None if saturated is None else saturated.any(axis=-1)
         camera = None
         kpath = Path(args.intrinsics) if args.intrinsics else (
             d / "K.txt" if d.is_dir() else None)
@@ -262,7 +268,19 @@ def _load_folder(args, open_stack=None):
             "give a mask of the image size",
         )
     images = images if open_stack is not None and layout != "DiLiGenT" else np.asarray(images)
+    if with_saturated:
+        return images, np.asarray(lights), mask, gt, layout, camera, saturated
     return images, np.asarray(lights), mask, gt, layout, camera
+
+
+def _auto_saturated(images):
+    """The observations ``saturation="auto"`` drops from ``images`` (bool, their shape)."""
+    import numpy as np
+
+    from .solver._observations import auto_saturation, image_peak
+
+    level = auto_saturation(*image_peak(images), len(images))
+    return np.asarray(images) >= level
 
 
 def _per_pixel(images, fn, *, grey=False):
@@ -456,7 +474,8 @@ def _cmd_solve(args, job: bool = False) -> int:
                 f"{'a distributed job' if job else '--per-channel'}; raise --max-memory or "
                 "drop the option")
         if plan is None:
-            images, lights, mask, gt, layout, camera = _load_folder(args)
+            images, lights, mask, gt, layout, camera, saturated = _load_folder(
+                args, with_saturated=True)
     if plan is not None:  # images larger than memory: read, solved and written by row bands
         return solve_banded(args, plan, rmap=rmap, robust=robust, t_start=t_start,
                             load_folder=_load_folder, check_camera=_check_integrate_camera,
@@ -469,9 +488,17 @@ def _cmd_solve(args, job: bool = False) -> int:
     grey = to_grey(images) if colour else images
     k, h, w = grey.shape
     npx = int(mask.sum()) if mask is not None else h * w
+    # Saturated observations (any channel clipped, found before the intensities were divided
+    # out) are dropped by the grey solve and the map fit; a per-channel solve keeps "auto".
+    sat_grey = None if saturated is None else (
+        saturated.any(axis=-1) if saturated.ndim == 4 else saturated)
+    if sat_grey is not None and np.array_equal(sat_grey, _auto_saturated(grey)):
+        sat_grey = None  # the solver's own plateau rule finds them (as out of core)
+    n_sat = 0 if sat_grey is None else int(sat_grey.sum())
     print(f"jaxps solve: {args.data} ({layout}, {k} images {w}x{h}"
           f"{_colour_note(colour, args.per_channel)}, {npx} pixels to solve"
-          f"{f', perspective camera fx = {camera.fx:.1f} px' if perspective else ''})")
+          f"{f', perspective camera fx = {camera.fx:.1f} px' if perspective else ''}"
+          f"{f', {n_sat} saturated observations dropped' if n_sat else ''})")
     per_channel = bool(args.per_channel) and colour
     if args.per_channel and not colour:
         print("--per-channel: the images have one channel; solved as usual")
@@ -483,9 +510,9 @@ def _cmd_solve(args, job: bool = False) -> int:
             _auto_map(images[..., c], lights, mask, args.imax, sys.stdout, robust=robust,
                       views=views_img)[0] for c in range(images.shape[-1])]
         rmap = channel_maps[0]
-    elif rmap is None:
-        rmap, fit = _auto_map(grey, lights, mask, args.imax, sys.stdout, robust=robust,
-                              views=views_img)
+    elif rmap is None:  # saturated observations as shadowed (the fit drops those)
+        rmap, fit = _auto_map(grey if not n_sat else np.where(sat_grey, 0.0, grey), lights,
+                              mask, args.imax, sys.stdout, robust=robust, views=views_img)
     eq = f"normalized eq. (17), I_max = {args.imax:g}" if args.imax else "unnormalized eq. (16)"
     print(f"map: {args.map} ({type(rmap).__name__}); {eq}"
           f"{'; robust (outlier-aware)' if robust else ''}"
@@ -500,7 +527,8 @@ def _cmd_solve(args, job: bool = False) -> int:
         if per_channel:
             res, channel_albedo_pc = _solve_per_channel(images, lights, channel_maps, bar, kw)
         else:
-            res = ps_solve(grey, lights, rmap, progress=bar, **kw)
+            res = ps_solve(grey, lights, rmap, progress=bar,
+                           saturation=sat_grey if n_sat else "auto", **kw)
     except ValueError as e:  # lights/images the solver cannot use (coplanar, K < 3, ...)
         raise DataError(args.data, f"cannot solve: {e}", "check the lights and the images") \
             from None

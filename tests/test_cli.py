@@ -547,6 +547,33 @@ def test_robust_solve_records_inliers(tmp_path, diligent_dir, capsys):
     assert "outliers" in summary["statistics"]
 
 
+def test_colour_channel_clipped_under_light_intensities_is_dropped(tmp_path, scene, capsys):
+    """DiLiGenT's case: the red channel clipped at the highlights, per-light and per-channel
+    intensities divided out by the loader (so the clipped values form no plateau any more,
+    in colour or in grey): the observations are dropped, not fitted."""
+    images, lights, mask, normals = scene
+    k = len(lights)
+    inten = np.random.default_rng(3).uniform(0.8, 1.2, (k, 3))
+    gain = np.array([1.0 / 0.7, 0.6, 0.3]) / images.max()  # red clips above 70 % of its peak
+    raw = np.minimum(images[..., None] * gain * inten[:, None, None, :], 1.0)
+    data = tmp_path / "clipped"
+    jio.write_diligent(data, raw.astype(np.float32), lights, intensities=inten, mask=mask,
+                       normals_gt=normals, bit_depth=16)
+    out = tmp_path / "out"
+    argv = ["solve", str(data), "--map", "tagare-eq12", "--out", str(out), "-q",
+            "--integrate", "none"]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    n_clipped = int(np.sum((raw >= 1.0).any(axis=-1) & mask))
+    assert n_clipped > 0 and f"{int(np.sum((raw >= 1.0).any(axis=-1)))} saturated " \
+        "observations dropped" in printed
+    status = np.load(out / "status.npy")
+    ok = mask & (status == int(jaxps.Status.CONVERGED))
+    assert ok.sum() >= 0.95 * mask.sum()
+    err, _ = jio.angular_error_stats(np.load(out / "normals.npy"), normals, ok)
+    assert np.nanmax(err) < 0.05
+
+
 def test_solve_with_intrinsics_integrates_perspective_depth(tmp_path, scene):
     """A folder with K.txt: perspective integration (depth along the optical axis, mean 1),
     a mesh in camera coordinates, the camera in summary.json; --integrate dct is refused."""

@@ -175,6 +175,55 @@ def test_clipped_images_are_detected_as_saturated(scene):
     assert np.all(np.asarray(res.status)[three] == int(Status.AMBIGUOUS))
 
 
+def test_a_saturation_mask_drops_clipped_values_that_form_no_plateau(scene):
+    # Clipped values divided by per-light intensities (as DiLiGenT's loader does) differ
+    # per light, so the plateau rule cannot see them; the mask names them.
+    s, lights, rmap, images = scene
+    gain = np.linspace(0.8, 1.2, len(lights))[:, None, None].astype(np.float32)
+    clipped = np.minimum(images * gain, 0.3) / gain
+    flagged = images * gain >= 0.3
+    plain = jaxps.solve(clipped, lights, rmap, mask=s.mask)
+    res = jaxps.solve(clipped, lights, rmap, mask=s.mask, saturation=flagged)
+    ref = jaxps.solve(np.where(flagged, 0.0, images), lights, rmap, mask=s.mask)
+    worst, n_ok = _worst_ok_error(res, s.normals)
+    worst_plain, n_ok_plain = _worst_ok_error(plain, s.normals)
+    # the mask: every pixel left with redundant unclipped observations is ok and right; the
+    # clipped values count as lit (SATURATED, not TOO_FEW_LIGHTS, where too few remain), and
+    # not as dark ones (zeroed, they contradict the model: most pixels then fail)
+    n_used = np.asarray(res.n_used)
+    assert worst < 0.01 and n_ok == int(np.sum(s.mask & (n_used >= 4))) > n_ok_plain
+    assert n_ok > 10 * int(np.asarray(ref.ok).sum())
+    assert res.summary().get("SATURATED", 0) > 0 and "SATURATED" not in plain.summary()
+    assert np.array_equal(n_used, np.asarray(ref.n_used))
+    assert worst_plain > 0.01 or n_ok_plain < n_ok
+    with pytest.raises(ValueError, match="saturation mask must have the images' shape"):
+        jaxps.solve(clipped, lights, rmap, saturation=flagged[:, :3])
+    with pytest.raises(ValueError, match="bool array"):
+        jaxps.solve(clipped, lights, rmap, saturation=flagged.astype(np.float32))
+
+
+def test_load_diligent_finds_saturation_before_dividing_the_intensities(tmp_path):
+    import jaxps.io as jio
+
+    rng = np.random.default_rng(0)
+    k = 6
+    raw = rng.uniform(0.05, 0.9, (k, 5, 7, 3)).astype(np.float32)
+    raw[:, :2, :, 0] = 1.0  # the red channel clipped at full scale in two rows
+    inten = rng.uniform(0.5, 2.0, (k, 3))
+    lights = np.asarray(jaxps.lights.ring(k, 30.0))
+    jio.write_diligent(tmp_path, raw, lights, intensities=inten, bit_depth=16)
+    ds = jio.load_diligent(tmp_path)
+    assert ds.saturated.shape == raw.shape
+    assert np.array_equal(ds.saturated, raw >= 1.0)
+    # after the division the clipped values differ per light: no plateau left to find
+    assert len(np.unique(ds.images[ds.saturated])) == k
+    grey = jio.load_diligent(tmp_path, grey=True)
+    assert np.array_equal(grey.saturated, (raw >= 1.0).any(axis=-1))
+    clean = rng.uniform(0.05, 0.9, raw.shape).astype(np.float32)  # nothing clipped
+    jio.write_diligent(tmp_path / "clean", clean, lights, intensities=inten, bit_depth=16)
+    assert jio.load_diligent(tmp_path / "clean").saturated is None
+
+
 def test_poor_fit_has_a_message():
     assert "residual is far above" in Status.POOR_FIT.message
 

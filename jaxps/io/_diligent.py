@@ -38,6 +38,7 @@ import numpy as np
 
 from .. import lights as _lights_mod
 from ..camera import Camera
+from ..solver._observations import raw_saturation
 from ._errors import DataError
 from ._images import _read_png, load_images, read_image, to_grey
 from ._lights import check_directions, check_intensities, read_table
@@ -70,6 +71,13 @@ class Dataset:
     #: the camera: perspective from ``K.txt`` (or ``intrinsics=``), ``None`` (orthographic, as
     #: the solvers assume by default) when the folder has no intrinsics
     camera: Camera | None = None
+    #: ``(K, H, W)`` (grey, also after ``grey=True``: any channel) or ``(K, H, W, C)`` bool:
+    #: the saturated observations, found in the stack as read (before linearisation and the
+    #: division by the intensities, after which a clipped value is a different number per
+    #: light and channel): the values at the stack's maximum when they form a plateau
+    #: (`jaxps.solver._observations.raw_saturation`); ``None`` when there is none. Pass it
+    #: to ``jaxps.solve(..., saturation=ds.saturated)``.
+    saturated: np.ndarray | None = None
 
 
 def _read_names(path: Path) -> list[str]:
@@ -229,6 +237,7 @@ def load_diligent(
             f"has {inten.shape[1]} intensity columns for {images.shape[-1]}-channel images",
             "give one intensity per light, or one per light and channel",
         )
+    saturated = raw_saturation(images, len(names))
     if linearize is not None:
         if np.ndim(linearize) == 0 and not isinstance(linearize, (str, os.PathLike)):
             images = _linearize(images, gamma=float(linearize))
@@ -238,6 +247,8 @@ def load_diligent(
         images = _divide(images, inten)
     if grey and images.ndim == 4:
         images = to_grey(images)
+        if saturated is not None:
+            saturated = saturated.any(axis=-1)
     mpath = d / "mask.png"
     mask = _read_mask(mpath, hw) if mpath.exists() else None
     normals = _read_normals(d, hw)
@@ -256,6 +267,7 @@ def load_diligent(
         names=names,
         path=str(d),
         camera=camera,
+        saturated=saturated,
     )
 
 

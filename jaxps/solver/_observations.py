@@ -11,6 +11,10 @@ the mask → ``MASKED``. Everything is vectorised over the lights (no per-light 
 leaves a plateau at its largest value. When more than ``max(K, 10⁻³ n_valid)`` valid
 observations equal the stack's maximum exactly, observations at that maximum are taken as
 saturated; a rendered or unclipped stack has no such plateau and nothing is dropped.
+Images divided by per-light (and per-channel) intensities, or colour channels combined into
+grey, no longer show the plateau: the loaders find it in the stack as read
+(`raw_saturation`) and hand the solver a mask of saturated observations
+(``solve(saturation=<bool array>)``, `mark_saturated`).
 """
 
 from __future__ import annotations
@@ -59,6 +63,42 @@ def auto_saturation(peak, n_peak, n_valid, n_lights):
         return peak if plateau else float("inf")
     plateau = (n_peak > jnp.maximum(n_lights, 1e-3 * n_valid)) & (peak > 0)
     return jnp.where(plateau, peak, jnp.inf)
+
+
+def raw_saturation(raw, n_lights):
+    """The saturated observations of a stack *as read* (before linearisation and the
+    division by the lights' intensities, which turn one clipped sensor value into a
+    different number per light and channel, so that the plateau rule cannot see it
+    afterwards): ``raw >= peak`` (same shape as ``raw``, e.g. ``(K, H, W, C)``) where the
+    plateau rule of the module docs holds, else ``None``."""
+    raw = np.asarray(raw)
+    peak, n_peak, n_valid = image_peak(raw)
+    level = auto_saturation(peak, n_peak, n_valid, n_lights)
+    if not np.isfinite(level):
+        return None
+    return raw >= level
+
+
+def mark_saturated(images, saturated, threshold, dtype, not_concrete=False):
+    """``(images', threshold, level)`` for ``solve(saturation=<bool array>)``: the
+    observations flagged in ``saturated (K, N)`` set to ``level``, twice the largest valid
+    unflagged value (so that ``saturation=level`` drops exactly them, and they count as
+    lit, i.e. ``SATURATED`` where too few usable remain), a copy of ``images (K, N)`` in
+    ``dtype``; ``threshold`` (``None``: `SHADOW_FRACTION` of that largest value, which the
+    sentinels must not raise). ``images`` in memory and concrete (``not_concrete``: raise)."""
+    if not_concrete:
+        raise ValueError("solve: a saturation mask needs concrete images held in memory (not "
+                         "under jit/grad/vmap, not a pixel source); there, give a level, or "
+                         "set the saturated observations to 0 (dropped as shadowed)")
+    images = np.asarray(images).reshape(saturated.shape)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(images) & (images >= 0) & ~saturated
+    peak = float(np.max(images, where=ok, initial=0.0))
+    if threshold is None:
+        threshold = SHADOW_FRACTION * peak
+    level = min(2.0 * peak, float(np.finfo(dtype).max)) if peak > 0 else 1.0
+    out = np.where(saturated, np.asarray(level, dtype), np.asarray(images, dtype))
+    return out, threshold, level
 
 
 def default_shadow_threshold(images):

@@ -51,6 +51,7 @@ from ..lights import is_concrete, validate
 from ..reflectance import AbstractReflectanceMap
 from . import _validate as valid
 from ._dispatch import solve_chunked, solve_traced
+from ._observations import mark_saturated
 from ._options import SolverOptions
 from ._result import SolveResult
 from ._stream import AbstractPixelSource, AbstractSink
@@ -70,7 +71,7 @@ def solve(
     multistart: bool | str = True,
     init: str = "auto",
     shadow_threshold: float | None = None,
-    saturation: float | str | None = "auto",
+    saturation: float | str | Bool[ArrayLike, "K *S"] | None = "auto",
     min_lights: int = 3,
     noise_std: float | None = None,
     max_rotation: float = 0.2,
@@ -125,7 +126,12 @@ def solve(
       ``1e-3 × max(images)``).
     - ``saturation``: observations ≥ this are dropped as saturated. ``"auto"`` (default):
       the stack's maximum when it is a plateau (more than ``max(K, 10⁻³ n)`` values equal
-      it exactly, as a clipped sensor leaves), else none; ``None``: none.
+      it exactly, as a clipped sensor leaves), else none; ``None``: none. Or a bool array
+      of the images' shape ``(K, *S)``: the saturated observations themselves, for images
+      whose clipped values no longer form a plateau (divided by the lights' intensities,
+      colour combined into grey: `jaxps.io.load_diligent` finds them in the stack as read,
+      ``Dataset.saturated``; concrete images only, held in memory; the flagged values are
+      replaced in a copy of the images).
     - ``min_lights``: usable observations needed per pixel (≥ 3).
     - ``noise_std``: known noise level for the uncertainty (default: from the residual).
     - ``max_rotation``: LM step limit, radians of normal rotation per iteration.
@@ -218,7 +224,8 @@ def solve(
     images, lights, shape, mask_flat, imax_flat, dtype = _prepare(images, lights, imax, mask)
     views = _views(camera, shape, dtype, views)  # camera (issue 15): (N, 3) or None
     thr = valid.threshold("shadow_threshold", shadow_threshold, allow_zero=True)
-    sat = valid.saturation(saturation, images)
+    sat_mask = valid.saturation_mask(saturation, lights.shape[0], shape)
+    sat = None if sat_mask is not None else valid.saturation(saturation, images)
     f64 = dtype == jnp.float64
     if max_steps is None:
         max_steps = SolverOptions.default_max_steps(backend, f64)
@@ -255,6 +262,8 @@ def solve(
     if distributed and sink is not None:
         raise ValueError("solve: distributed=True does not take a sink (each process would "
                          "write its own chunks); gather the result and write it on process 0")
+    if sat_mask is not None:  # the flagged observations replaced in a copy
+        images, thr, sat = mark_saturated(images, sat_mask, thr, dtype, traced or source)
     if traced:
         images_kn = jnp.asarray(images).reshape(k, -1)
         mask_arr = jnp.ones(images_kn.shape[1], bool) if mask_flat is None else mask_flat

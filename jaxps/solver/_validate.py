@@ -100,6 +100,24 @@ def saturation(v, images):
     return f
 
 
+def saturation_mask(saturation, k, shape):
+    """``saturation`` as a ``(K, N)`` bool NumPy array when it is a bool array (validated
+    against the images' shape ``(K, *shape)``), else ``None`` (a level, "auto" or None)."""
+    if saturation is None or isinstance(saturation, str | int | float):
+        return None
+    a = np.asarray(saturation)
+    if a.dtype != np.bool_:
+        if a.ndim == 0:
+            return None  # a level as a 0-d array
+        raise ValueError(f"solve: saturation must be a number, 'auto', None or a bool array "
+                         f"of the images' shape, got an array of dtype {a.dtype}")
+    if tuple(a.shape) != (k,) + tuple(shape):
+        raise ValueError(f"solve: a saturation mask must have the images' shape "
+                         f"{(k,) + tuple(shape)} (True: a saturated observation), got "
+                         f"{tuple(a.shape)}")
+    return a.reshape(k, -1)
+
+
 def check_devices(devices):
     """``None``, ``"all"`` or a non-empty list of JAX devices."""
     if devices is None or (isinstance(devices, str) and devices == "all"):
