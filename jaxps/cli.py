@@ -273,14 +273,15 @@ def _load_folder(args, open_stack=None, with_saturated=False):
     return images, np.asarray(lights), mask, gt, layout, camera
 
 
-def _auto_saturated(images):
-    """The observations ``saturation="auto"`` drops from ``images`` (bool, their shape)."""
+def _auto_finds(images, saturated) -> bool:
+    """Whether ``saturation="auto"`` drops exactly the observations ``saturated`` of
+    ``images`` (bool, their shape)."""
     import numpy as np
 
     from .solver._observations import auto_saturation, image_peak
 
     level = auto_saturation(*image_peak(images), len(images))
-    return np.asarray(images) >= level
+    return bool(np.isfinite(level)) and np.array_equal(np.asarray(images) >= level, saturated)
 
 
 def _per_pixel(images, fn, *, grey=False):
@@ -492,7 +493,8 @@ def _cmd_solve(args, job: bool = False) -> int:
     # out) are dropped by the grey solve and the map fit; a per-channel solve keeps "auto".
     sat_grey = None if saturated is None else (
         saturated.any(axis=-1) if saturated.ndim == 4 else saturated)
-    if sat_grey is not None and np.array_equal(sat_grey, _auto_saturated(grey)):
+    del saturated
+    if sat_grey is not None and _auto_finds(grey, sat_grey):
         sat_grey = None  # the solver's own plateau rule finds them (as out of core)
     n_sat = 0 if sat_grey is None else int(sat_grey.sum())
     print(f"jaxps solve: {args.data} ({layout}, {k} images {w}x{h}"
@@ -527,8 +529,15 @@ def _cmd_solve(args, job: bool = False) -> int:
         if per_channel:
             res, channel_albedo_pc = _solve_per_channel(images, lights, channel_maps, bar, kw)
         else:
-            res = ps_solve(grey, lights, rmap, progress=bar,
-                           saturation=sat_grey if n_sat else "auto", **kw)
+            sat_kw = {}
+            if n_sat:  # marked in the grey stack itself (the command's own copy)
+                from .solver._observations import mark_saturated
+
+                grey, thr, level = mark_saturated(grey, sat_grey.reshape(k, -1), None,
+                                                  grey.dtype, in_place=True)
+                grey = grey.reshape(k, h, w)
+                sat_kw = dict(saturation=level, shadow_threshold=thr)
+            res = ps_solve(grey, lights, rmap, progress=bar, **sat_kw, **kw)
     except ValueError as e:  # lights/images the solver cannot use (coplanar, K < 3, ...)
         raise DataError(args.data, f"cannot solve: {e}", "check the lights and the images") \
             from None

@@ -79,13 +79,15 @@ def raw_saturation(raw, n_lights):
     return raw >= level
 
 
-def mark_saturated(images, saturated, threshold, dtype, not_concrete=False):
+def mark_saturated(images, saturated, threshold, dtype, not_concrete=False, in_place=False):
     """``(images', threshold, level)`` for ``solve(saturation=<bool array>)``: the
     observations flagged in ``saturated (K, N)`` set to ``level``, twice the largest valid
     unflagged value (so that ``saturation=level`` drops exactly them, and they count as
     lit, i.e. ``SATURATED`` where too few usable remain), a copy of ``images (K, N)`` in
     ``dtype``; ``threshold`` (``None``: `SHADOW_FRACTION` of that largest value, which the
-    sentinels must not raise). ``images`` in memory and concrete (``not_concrete``: raise)."""
+    sentinels must not raise). ``images`` in memory and concrete (``not_concrete``: raise);
+    ``in_place``: written into ``images`` itself (a NumPy array of ``dtype``, the caller's
+    own: the command line's grey stack), no copy."""
     if not_concrete:
         raise ValueError("solve: a saturation mask needs concrete images held in memory (not "
                          "under jit/grad/vmap, not a pixel source); there, give a level, or "
@@ -94,9 +96,13 @@ def mark_saturated(images, saturated, threshold, dtype, not_concrete=False):
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(images) & (images >= 0) & ~saturated
     peak = float(np.max(images, where=ok, initial=0.0))
+    del ok
     if threshold is None:
         threshold = SHADOW_FRACTION * peak
     level = min(2.0 * peak, float(np.finfo(dtype).max)) if peak > 0 else 1.0
+    if in_place:
+        np.copyto(images, np.asarray(level, images.dtype), where=saturated)
+        return images, threshold, level
     out = np.where(saturated, np.asarray(level, dtype), np.asarray(images, dtype))
     return out, threshold, level
 
