@@ -76,7 +76,8 @@ class Dataset:
     #: division by the intensities, after which a clipped value is a different number per
     #: light and channel): the values at the stack's maximum when they form a plateau
     #: (`jaxps.solver._observations.raw_saturation`); ``None`` when there is none. Pass it
-    #: to ``jaxps.solve(..., saturation=ds.saturated)``.
+    #: to ``jaxps.solve(..., saturation=ds.saturated)`` (a grey solve of colour images:
+    #: ``saturation=ds.saturated.any(axis=-1)``).
     saturated: np.ndarray | None = None
 
 
