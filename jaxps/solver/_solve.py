@@ -126,12 +126,9 @@ def solve(
       ``1e-3 × max(images)``).
     - ``saturation``: observations ≥ this are dropped as saturated. ``"auto"`` (default):
       the stack's maximum when it is a plateau (more than ``max(K, 10⁻³ n)`` values equal
-      it exactly, as a clipped sensor leaves), else none; ``None``: none. Or a bool array
-      of the images' shape ``(K, *S)``: the saturated observations themselves, for images
-      whose clipped values no longer form a plateau (divided by the lights' intensities,
-      colour combined into grey: `jaxps.io.load_diligent` finds them in the stack as read,
-      ``Dataset.saturated``; concrete images only, held in memory; the flagged values are
-      replaced in a copy of the images).
+      it exactly, as a clipped sensor leaves), else none; ``None``: none. Or a ``(K, *S)``
+      bool array of the saturated observations (images divided by light intensities or made
+      grey show no plateau: ``Dataset.saturated`` of `jaxps.io.load_diligent`; in memory).
     - ``min_lights``: usable observations needed per pixel (≥ 3).
     - ``noise_std``: known noise level for the uncertainty (default: from the residual).
     - ``max_rotation``: LM step limit, radians of normal rotation per iteration.
