@@ -490,9 +490,12 @@ def _cmd_solve(args, job: bool = False) -> int:
     k, h, w = grey.shape
     npx = int(mask.sum()) if mask is not None else h * w
     # Saturated observations (any channel clipped, found before the intensities were divided
-    # out) are dropped by the grey solve and the map fit; a per-channel solve keeps "auto".
+    # out) are dropped by the grey solve and the map fit.
     sat_grey = None if saturated is None else (
         saturated.any(axis=-1) if saturated.ndim == 4 else saturated)
+    # --per-channel: each channel its own slice (solve_channels)
+    sat_colour = saturated if args.per_channel and sat_grey is not None \
+        and saturated.ndim == 4 else None
     del saturated
     if sat_grey is not None and _auto_finds(grey, sat_grey):
         sat_grey = None  # the solver's own plateau rule finds them (as out of core)
@@ -509,8 +512,10 @@ def _cmd_solve(args, job: bool = False) -> int:
     channel_maps = None
     if per_channel:
         channel_maps = [rmap] * images.shape[-1] if rmap is not None else [
-            _auto_map(images[..., c], lights, mask, args.imax, sys.stdout, robust=robust,
-                      views=views_img)[0] for c in range(images.shape[-1])]
+            _auto_map(images[..., c] if sat_colour is None else
+                      np.where(sat_colour[..., c], 0.0, images[..., c]), lights, mask,
+                      args.imax, sys.stdout, robust=robust, views=views_img)[0]
+            for c in range(images.shape[-1])]
         rmap = channel_maps[0]
     elif rmap is None:  # saturated observations as shadowed (the fit drops those)
         rmap, fit = _auto_map(grey if not n_sat else np.where(sat_grey, 0.0, grey), lights,
@@ -527,6 +532,8 @@ def _cmd_solve(args, job: bool = False) -> int:
         kw = dict(imax=args.imax, mask=mask, chunk_size=args.chunk_size, robust=robust,
                   camera=camera if perspective else None, distributed=job)
         if per_channel:
+            if sat_colour is not None:
+                kw["saturation"] = sat_colour
             res, channel_albedo_pc = _solve_per_channel(images, lights, channel_maps, bar, kw)
         else:
             sat_kw = {}

@@ -91,7 +91,8 @@ def solve_channels(
     - ``min_std_deg``: floor of a channel's standard deviation in the weights (degrees;
       noise-free channels would otherwise weigh infinitely).
     - ``solve_kwargs``: passed to every [`jaxps.solve`][] call (``mask``, ``robust``,
-      ``imax`` …).
+      ``imax`` …); a ``saturation`` mask of the images' shape ``(K, *S, C)`` (e.g.
+      ``Dataset.saturated`` of `jaxps.io.load_diligent`) gives each channel its own slice.
 
     **Returns:** a [`ChannelSolve`][jaxps.colour.ChannelSolve].
 
@@ -111,7 +112,11 @@ def solve_channels(
                     ("min_std_deg", min_std_deg)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"solve_channels: {name} must be a positive number, got {v!r}")
-    results = tuple(solve(im[..., j], lights, maps[j], **solve_kwargs) for j in range(c))
+    sat = solve_kwargs.pop("saturation", "auto")
+    own = not isinstance(sat, str | int | float | type(None)) and np.shape(sat) == im.shape
+    results = tuple(solve(im[..., j], lights, maps[j],
+                          saturation=np.asarray(sat)[..., j] if own else sat, **solve_kwargs)
+                    for j in range(c))
 
     n = np.stack([np.asarray(r.normals, np.float64) for r in results])  # (C, *S, 3)
     ok = np.stack([np.asarray(r.ok) for r in results])  # (C, *S)

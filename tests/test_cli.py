@@ -547,7 +547,9 @@ def test_robust_solve_records_inliers(tmp_path, diligent_dir, capsys):
     assert "outliers" in summary["statistics"]
 
 
-def test_colour_channel_clipped_under_light_intensities_is_dropped(tmp_path, scene, capsys):
+@pytest.mark.parametrize("per_channel", [False, True])
+def test_colour_channel_clipped_under_light_intensities_is_dropped(tmp_path, scene, capsys,
+                                                                   per_channel):
     """DiLiGenT's case: the red channel clipped at the highlights, per-light and per-channel
     intensities divided out by the loader (so the clipped values form no plateau any more,
     in colour or in grey): the observations are dropped, not fitted."""
@@ -561,7 +563,7 @@ def test_colour_channel_clipped_under_light_intensities_is_dropped(tmp_path, sce
                        normals_gt=normals, bit_depth=16)
     out = tmp_path / "out"
     argv = ["solve", str(data), "--map", "tagare-eq12", "--out", str(out), "-q",
-            "--integrate", "none"]
+            "--integrate", "none"] + (["--per-channel"] if per_channel else [])
     assert cli.main(argv) == 0
     printed = capsys.readouterr().out
     n_clipped = int(np.sum((raw >= 1.0).any(axis=-1) & mask))

@@ -49,6 +49,26 @@ def test_per_channel_maps_recover_the_normals(colour_scene):
     assert res.summary().get("CONVERGED", 0) == int(res.ok.sum())
 
 
+def test_a_saturation_mask_gives_each_channel_its_slice(colour_scene):
+    s, lights, maps, images = colour_scene
+    gain = np.linspace(0.8, 1.2, len(lights))[:, None, None, None]
+    level = 0.7 * float(images[..., 0].max())  # the red channel clipped, then divided
+    clipped = images.copy()
+    clipped[..., 0] = np.minimum(images[..., 0] * gain[..., 0], level) / gain[..., 0]
+    flagged = np.zeros(images.shape, bool)
+    flagged[..., 0] = images[..., 0] * gain[..., 0] >= level
+    plain = solve_channels(clipped, lights, maps, mask=s.mask)
+    res = solve_channels(clipped, lights, maps, mask=s.mask, saturation=flagged)
+    red, red_plain = res.channels[0], plain.channels[0]
+    n_used = np.asarray(red.n_used)
+    assert int(np.asarray(red.ok).sum()) == int(np.sum(s.mask & (n_used >= 4))) > \
+        int(np.asarray(red_plain.ok).sum())
+    assert np.max(_errors(red.normals, s.normals, np.asarray(red.ok))) < 0.01
+    for j in (1, 2):  # the other channels are not touched
+        assert np.array_equal(np.asarray(res.channels[j].status),
+                              np.asarray(plain.channels[j].status))
+
+
 def test_a_single_map_is_used_for_every_channel(colour_scene):
     s, lights, maps, images = colour_scene
     same = np.repeat(images[..., :1], 3, axis=-1)
