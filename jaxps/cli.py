@@ -232,8 +232,10 @@ def _load_folder(args, open_stack=None, with_saturated=False):
                 f"has {len(lights)} lights for {len(images)} images in {d}",
                 "give one light per image, in the images' order",
             )
-        # before linearising and dividing, which hide the clipped sensor values' plateau
-        saturated = raw_saturation(images, len(images)) if open_stack is None else None
+        # before dividing and averaging the channels, which hide the clipped sensor values'
+        # plateau (a gamma keeps it: one clipped value stays one value)
+        hidden = open_stack is None and (lf.intensities is not None or images.ndim == 4)
+        saturated = raw_saturation(images, len(images)) if hidden else None
         if args.gamma is not None:
             images = _per_pixel(images, lambda a, i: linearize(a, gamma=float(args.gamma)))
         if lf.intensities is not None:
@@ -278,10 +280,10 @@ def _auto_finds(images, saturated) -> bool:
     ``images`` (bool, their shape)."""
     import numpy as np
 
-    from .solver._observations import auto_saturation, image_peak
+    from .solver._observations import raw_saturation
 
-    level = auto_saturation(*image_peak(images), len(images))
-    return bool(np.isfinite(level)) and np.array_equal(np.asarray(images) >= level, saturated)
+    found = raw_saturation(images, len(images))
+    return found is not None and np.array_equal(found, saturated)
 
 
 def _per_pixel(images, fn, *, grey=False):

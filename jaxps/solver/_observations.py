@@ -79,19 +79,15 @@ def raw_saturation(raw, n_lights):
     return raw >= level
 
 
-def mark_saturated(images, saturated, threshold, dtype, not_concrete=False, in_place=False):
+def mark_saturated(images, saturated, threshold, dtype, in_place=False):
     """``(images', threshold, level)`` for ``solve(saturation=<bool array>)``: the
     observations flagged in ``saturated (K, N)`` set to ``level``, twice the largest valid
     unflagged value (so that ``saturation=level`` drops exactly them, and they count as
     lit, i.e. ``SATURATED`` where too few usable remain), a copy of ``images (K, N)`` in
     ``dtype``; ``threshold`` (``None``: `SHADOW_FRACTION` of that largest value, which the
-    sentinels must not raise). ``images`` in memory and concrete (``not_concrete``: raise);
-    ``in_place``: written into ``images`` itself (a NumPy array of ``dtype``, the caller's
-    own: the command line's grey stack), no copy."""
-    if not_concrete:
-        raise ValueError("solve: a saturation mask needs concrete images held in memory (not "
-                         "under jit/grad/vmap, not a pixel source); there, give a level, or "
-                         "set the saturated observations to 0 (dropped as shadowed)")
+    sentinels must not raise). ``images`` concrete, in memory; ``in_place``: written into
+    ``images`` itself (a NumPy array of ``dtype``, the caller's own: the command line's grey
+    stack), no copy."""
     images = np.asarray(images).reshape(saturated.shape)
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(images) & (images >= 0) & ~saturated

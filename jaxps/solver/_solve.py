@@ -221,7 +221,7 @@ def solve(
     images, lights, shape, mask_flat, imax_flat, dtype = _prepare(images, lights, imax, mask)
     views = _views(camera, shape, dtype, views)  # camera (issue 15): (N, 3) or None
     thr = valid.threshold("shadow_threshold", shadow_threshold, allow_zero=True)
-    sat_mask = valid.saturation_mask(saturation, lights.shape[0], shape)
+    sat_mask = valid.saturation_mask(saturation, images, lights.shape[0], shape)
     sat = None if sat_mask is not None else valid.saturation(saturation, images)
     f64 = dtype == jnp.float64
     if max_steps is None:
@@ -260,7 +260,7 @@ def solve(
         raise ValueError("solve: distributed=True does not take a sink (each process would "
                          "write its own chunks); gather the result and write it on process 0")
     if sat_mask is not None:  # the flagged observations replaced in a copy
-        images, thr, sat = mark_saturated(images, sat_mask, thr, dtype, traced or source)
+        images, thr, sat = mark_saturated(images, sat_mask, thr, dtype)
     if traced:
         images_kn = jnp.asarray(images).reshape(k, -1)
         mask_arr = jnp.ones(images_kn.shape[1], bool) if mask_flat is None else mask_flat

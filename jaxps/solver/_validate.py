@@ -100,11 +100,19 @@ def saturation(v, images):
     return f
 
 
-def saturation_mask(saturation, k, shape):
+def saturation_mask(saturation, images, k, shape):
     """``saturation`` as a ``(K, N)`` bool NumPy array when it is a bool array (validated
-    against the images' shape ``(K, *shape)``), else ``None`` (a level, "auto" or None)."""
+    against the images' shape ``(K, *shape)``; the images and the mask concrete and in
+    memory), else ``None`` (a level, "auto" or None)."""
+    from ._stream import AbstractPixelSource
+
     if saturation is None or isinstance(saturation, str | int | float):
         return None
+    if not (is_concrete(saturation) and is_concrete(images)) or \
+            isinstance(images, AbstractPixelSource):
+        raise ValueError("solve: a saturation mask needs concrete images held in memory (not "
+                         "under jit/grad/vmap, not a pixel source); there, give a level, or "
+                         "set the saturated observations to 0 (dropped as shadowed)")
     a = np.asarray(saturation)
     if a.dtype != np.bool_:
         if a.ndim == 0:
