@@ -16,7 +16,10 @@ the ground truth; their images are 612×512).
 2. *levels*: the image-level statistics of the solve — the peak behind the shadow
    threshold and the ``saturation="auto"`` plateau test, the Immerkær noise estimate —
    computed over the whole image band by band, equal to the in-memory values
-   (`jaxps.solver._stream`).
+   (`jaxps.solver._stream`); where the intensities are divided out or the channels
+   averaged (which hide a clipped sensor's plateau), the saturated observations are found
+   in the frames as read and marked in the grey stack as the in-memory command marks them
+   (`saturation_bands`: two more passes).
 3. *solve*: the in-memory solve's chunks, gathered from cached bands
    (`StackPixels`); outputs go by bands straight into the staged ``normals.npy``,
    ``imax.npy``, ``status.npy`` and ``outlier_fraction.npy`` (`ResultBands`).
@@ -398,22 +401,30 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
     band = plan.band_rows
     print(f"out of core: {plan.reason}; row bands of {band} rows")
     with mem.stage("frames"):
-        stack, lights, mask, _gt, layout, camera = load_folder(
-            args, open_stack=lambda d: open_stack(d, scratch))
+        stack, lights, mask, _gt, layout, camera, raw = load_folder(
+            args, open_stack=lambda d: open_stack(d, scratch), with_saturated=True)
     perspective = camera is not None and camera.is_perspective
     check_camera(args, camera)
     colour = stack.ndim == 4
     k, h, w = stack.shape[:3]
     npx = int(mask.sum()) if mask is not None else h * w
+    grey, sat_kw, n_sat = stack.grey(), {}, 0
+    if raw is not None:
+        with mem.stage("levels"):
+            marks = saturation_bands(raw, grey, band)
+        if marks is not None:
+            grey, sat_kw, n_sat = marks
     print(f"jaxps solve: {args.data} ({layout}, {k} images {w}x{h}"
           f"{', colour (solved on grey)' if colour else ''}, {npx} pixels to solve"
-          f"{f', perspective camera fx = {camera.fx:.1f} px' if perspective else ''})")
-    source = StackPixels(stack, band)
+          f"{f', perspective camera fx = {camera.fx:.1f} px' if perspective else ''}"
+          f"{f', {n_sat} saturated observations dropped' if n_sat else ''})")
+    source = StackPixels(grey, band)
     views = camera.view_vectors((h, w), np.float32) if perspective else None
     fit = None
     if rmap is None:
         with mem.stage("auto map"):
-            rmap, fit = _auto_map_banded(source, lights, mask, args, robust, auto_map, views)
+            rmap, fit = _auto_map_banded(source, lights, mask, args, robust, auto_map, views,
+                                         sat_kw.get("saturation"))
     eq = f"normalized eq. (17), I_max = {args.imax:g}" if args.imax else "unnormalized eq. (16)"
     print(f"map: {args.map} ({type(rmap).__name__}); {eq}"
           f"{'; robust (outlier-aware)' if robust else ''}")
@@ -436,7 +447,7 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
             try:
                 ps_solve(source, lights, rmap, imax=args.imax, mask=mask, progress=progress,
                          chunk_size=args.chunk_size, robust=robust,
-                         camera=camera if perspective else None, sink=sink)
+                         camera=camera if perspective else None, sink=sink, **sat_kw)
             except ValueError as e:
                 raise DataError(args.data, f"cannot solve: {e}",
                                 "check the lights and the images") from None
@@ -479,16 +490,64 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
     return 0
 
 
-def _auto_map_banded(source, lights, mask, args, robust, auto_map, views):
+def saturation_bands(raw, grey, band_rows: int):
+    """The saturated observations of ``jaxps solve``'s in-memory path, band by band:
+    ``(marked, solve keywords, count)`` or ``None`` (none, or exactly those the solver's
+    ``saturation="auto"`` finds in ``grey``). ``raw``: the stack as read
+    (`jaxps.io.BandedStack`, colour or grey), whose plateau rule
+    (`jaxps.solver._observations.raw_saturation`) flags an observation when any channel is
+    clipped; ``grey``: the solver's stack (divided, averaged). ``marked``: ``grey`` with
+    the flagged observations at ``saturation=`` (twice the largest unflagged value) and
+    ``shadow_threshold=`` from that value, as `jaxps.solver._observations.mark_saturated`
+    gives them in memory (the same numbers). Two passes over the bands: the plateau, then
+    the flags (as ``+inf`` through the transforms, which keep it) and the peaks."""
+    from .solver._observations import SHADOW_FRACTION, auto_saturation, image_peak
+
+    raw = raw.as_read()
+    peak, n_peak, n_valid = 0.0, 0, 0
+    for _, b in raw.bands(band_rows):
+        p, c, v = image_peak(b)
+        n_valid += v
+        peak, n_peak = (p, c) if p > peak else (peak, n_peak + c * (p == peak))
+    level = auto_saturation(peak, n_peak if n_valid else 0, n_valid, len(raw))
+    if not np.isfinite(level):
+        return None
+    flagged = grey.map_raw(lambda a, _: np.where(a >= level, np.inf, a))
+    n_sat, top = 0, 0.0  # flagged count; largest unflagged valid value
+    g_peak, g_n, g_valid, lo, hi = 0.0, 0, 0, np.inf, -np.inf  # for the auto rule on grey
+    for (_, f), (_, g) in zip(flagged.bands(band_rows), grey.bands(band_rows)):
+        m = np.isposinf(f)
+        n_sat += int(np.count_nonzero(m))
+        with np.errstate(invalid="ignore"):
+            top = max(top, float(np.max(f, where=np.isfinite(f) & (f >= 0), initial=0.0)))
+        p, c, v = image_peak(g)
+        g_valid += v
+        g_peak, g_n = (p, c) if p > g_peak else (g_peak, g_n + c * (p == g_peak))
+        if m.any():
+            lo, hi = min(lo, float(np.min(g[m]))), max(hi, float(np.max(g[m])))
+    g_level = auto_saturation(g_peak, g_n if g_valid else 0, g_valid, len(raw))
+    if n_sat == 0 or (np.isfinite(g_level) and lo == hi == g_level and g_n == n_sat):
+        return None  # the solver's own rule drops exactly these (as in memory)
+    sentinel = min(2.0 * top, float(np.finfo(grey.dtype).max)) if top > 0 else 1.0
+    marked = flagged.map(lambda a, _: np.where(np.isposinf(a), np.asarray(sentinel, a.dtype),
+                                               a))
+    return marked, dict(saturation=sentinel, shadow_threshold=SHADOW_FRACTION * top), n_sat
+
+
+def _auto_map_banded(source, lights, mask, args, robust, auto_map, views, saturated_at=None):
     """``--map auto`` on the subsample `jaxps.fit.auto_map` would draw, gathered from the
-    bands (its rule for usable pixels evaluated band by band)."""
+    bands (its rule for usable pixels evaluated band by band); observations at or above
+    ``saturated_at`` (the marks of `saturation_bands`) as shadowed, as in memory."""
     from .fit._auto import sample_pixels
+
+    def unmarked(a):
+        return a if saturated_at is None else np.where(a >= saturated_at, 0.0, a).astype(a.dtype)
 
     k, h, w = source.shape
     inside = np.ones(h * w, bool) if mask is None else np.asarray(mask, bool).ravel().copy()
     for i, b in enumerate(source.bands()):
         r0 = i * source.band_rows
-        flat = b.reshape(k, -1)
+        flat = unmarked(b.reshape(k, -1))
         with np.errstate(invalid="ignore"):
             ok = np.all(np.isfinite(flat), axis=0) & np.any(flat > 0, axis=0)
         inside[r0 * w: r0 * w + ok.size] &= ok
@@ -496,7 +555,7 @@ def _auto_map_banded(source, lights, mask, args, robust, auto_map, views):
         sel = sample_pixels(inside, 1000, 0)
     except ValueError:
         sel = np.zeros(0, np.int64)
-    sub = source.gather(sel)
+    sub = unmarked(source.gather(sel))
     v = None if views is None else np.asarray(views).reshape(-1, 3)[sel]
     return auto_map(sub, lights, None, args.imax, sys.stdout, robust=robust, views=v)
 

@@ -178,7 +178,10 @@ def _load_folder(args, open_stack=None, with_saturated=False):
     ``open_stack(path)``: instead of `jaxps.io.load_images`, e.g. `jaxps.io.open_stack` (a
     stack read by row bands; the radiometric steps then apply band by band).
     ``with_saturated``: also return the saturated observations found in the stack as read
-    (``(K, H, W[, C])`` bool or ``None``; `jaxps.io.Dataset.saturated`), in memory only."""
+    (``(K, H, W[, C])`` bool or ``None``; `jaxps.io.Dataset.saturated`); with ``open_stack``,
+    where dividing the intensities or averaging the channels would hide them, the stack as
+    read itself (`jaxps.io.BandedStack`: `jaxps._outofcore` finds them band by band), else
+    ``None``."""
     import numpy as np
 
     from .io import (
@@ -234,8 +237,10 @@ def _load_folder(args, open_stack=None, with_saturated=False):
             )
         # before dividing and averaging the channels, which hide the clipped sensor values'
         # plateau (a gamma keeps it: one clipped value stays one value)
-        hidden = open_stack is None and (lf.intensities is not None or images.ndim == 4)
-        saturated = raw_saturation(images, len(images)) if hidden else None
+        saturated = None
+        if lf.intensities is not None or images.ndim == 4:
+            # out of core: the stack as read, its plateau found band by band later
+            saturated = raw_saturation(images, len(images)) if open_stack is None else images
         if args.gamma is not None:
             images = _per_pixel(images, lambda a, i: linearize(a, gamma=float(args.gamma)))
         if lf.intensities is not None:
@@ -245,7 +250,8 @@ def _load_folder(args, open_stack=None, with_saturated=False):
             from .io import to_grey
 
             images = _per_pixel(images, lambda a, i: to_grey(a), grey=True)
-            saturated = None if saturated is None else saturated.any(axis=-1)
+            if isinstance(saturated, np.ndarray):
+                saturated = saturated.any(axis=-1)
         camera = None
         kpath = Path(args.intrinsics) if args.intrinsics else (
             d / "K.txt" if d.is_dir() else None)

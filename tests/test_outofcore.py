@@ -151,6 +151,45 @@ def test_open_stack_errors_and_transforms(tmp_path):
     assert np.array_equal(t.frame_rows(1, np.arange(4)), whole[1])
 
 
+def test_saturation_bands_equal_the_in_memory_marks(tmp_path):
+    """`_outofcore.saturation_bands` on a clipped colour stack with per-light intensities
+    gives the grey stack, level and threshold of `raw_saturation` + `mark_saturated` in
+    memory, bit for bit; a plain grey plateau (which ``saturation="auto"`` finds) and an
+    unclipped stack give ``None``."""
+    from jaxps.solver._observations import mark_saturated, raw_saturation
+
+    rng = np.random.default_rng(5)
+    raw = np.minimum(rng.uniform(0, 1.2, (6, 11, 9, 3)), 1.0).astype(np.float32)
+    e = rng.uniform(0.5, 2.0, (6, 3))
+    d = tmp_path / "clip"
+    d.mkdir()
+    for k, img in enumerate(raw):
+        np.save(d / f"{k}.npy", img)
+    stack = jio.open_stack(d, tmp_path)
+    grey = stack.map(lambda a, i: jio.divide_intensities(a, e[i])).grey()
+    marked, kw, n = _outofcore.saturation_bands(stack, grey, 4)
+    sat = raw_saturation(jio.load_images(d), 6).any(axis=-1)
+    whole = jio.to_grey(jio.divide_intensities(jio.load_images(d), e))
+    ref, thr, level = mark_saturated(whole, sat.reshape(6, -1), None, np.float32)
+    assert n == int(sat.sum()) > 0
+    assert kw == dict(saturation=level, shadow_threshold=thr)
+    assert np.array_equal(marked.rows(0, 11), ref.reshape(whole.shape))
+
+    g = tmp_path / "grey"
+    g.mkdir()
+    for k, img in enumerate(raw[..., 0]):
+        np.save(g / f"{k}.npy", img)
+    plain = jio.open_stack(g, tmp_path)
+    assert raw_saturation(raw[..., 0], 6) is not None
+    assert _outofcore.saturation_bands(plain, plain, 3) is None  # "auto" finds them
+    u = tmp_path / "unclipped"
+    u.mkdir()
+    for k, img in enumerate(rng.uniform(0, 0.9, (6, 11, 9, 3)).astype(np.float32)):
+        np.save(u / f"{k}.npy", img)
+    clean = jio.open_stack(u, tmp_path)
+    assert _outofcore.saturation_bands(clean, clean.grey(), 4) is None
+
+
 # ---------------------------------------------------------------------------------------------
 # the band writers against the whole-image writers
 
@@ -275,25 +314,33 @@ def test_image_levels_of_a_source_equal_the_array(tmp_path, png_folder):
 def test_banded_colour_robust_equals_in_memory(tmp_path):
     """Colour .npy frames (solved on grey, per-channel albedo, mesh colours), gamma,
     per-light intensities and the robust solve (outlier fractions, inlier counts). (32² and
-    the robust Lambertian solve of test_cli: the compilations are shared with it.)"""
+    the robust Lambertian solve of test_cli: the compilations are shared with it.) The red
+    channel clips: the saturated observations are found in the frames as read, before the
+    intensities are divided out and the channels averaged, and dropped as in memory."""
     s = sphere(32)
     lights = _lights12()
     grey = np.asarray(jaxps.render(s.normals, lights, jaxps.reflectance.tagare_eq12(), IMAX,
                                    mask=s.mask))
     e = np.linspace(0.8, 1.2, len(lights))
+    rgb = (grey[..., None] * np.array([0.9, 0.6, 0.3]) * e[:, None, None, None]) ** (1 / 2.2)
+    clip = np.float32(0.85 * rgb[..., 0].max())
+    rgb = np.minimum(rgb.astype(np.float32), clip)
+    n_sat = int(np.count_nonzero((rgb >= clip).any(axis=-1)))
+    assert 100 < n_sat < 0.05 * rgb[..., 0].size
     d = tmp_path / "colour"
     d.mkdir()
-    for k, img in enumerate(grey):
-        rgb = (img[..., None] * np.array([0.9, 0.6, 0.3]) * e[k]) ** (1 / 2.2)
-        np.save(d / f"img{k + 1}.npy", rgb.astype(np.float32))
+    for k, img in enumerate(rgb):
+        np.save(d / f"img{k + 1}.npy", img)
     (d / "lights.json").write_text(json.dumps({"directions": lights.tolist(),
                                                "intensities": e.tolist()}))
     common = ["solve", str(d), "--map", "lambertian", "-q", "--robust", "on", "--gamma", "2.2"]
-    rc, _, err = _run(common + ["--out", str(tmp_path / "a")])
+    rc, out_a, err = _run(common + ["--out", str(tmp_path / "a")])
     assert rc == 0, err
     rc, out, err = _run(common + ["--out", str(tmp_path / "b"), "--band-rows", "8"])
     assert rc == 0, err
     assert "albedo.npy" in out and "outlier_fraction.png" in out
+    dropped = f"{n_sat} saturated observations dropped"
+    assert dropped in out_a and dropped in out
     _assert_same_outputs(tmp_path / "a", tmp_path / "b")
 
 

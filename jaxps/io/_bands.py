@@ -112,6 +112,15 @@ class BandedStack:
         return dataclasses.replace(self, transforms=self.transforms + (fn,),
                                    channels=0 if grey else self.channels)
 
+    def map_raw(self, fn: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> BandedStack:
+        """As `map`, but ``fn`` acts on the bands as read, before the earlier transforms
+        (e.g. marking clipped sensor values before the intensities are divided out)."""
+        return dataclasses.replace(self, transforms=(fn,) + self.transforms)
+
+    def as_read(self) -> BandedStack:
+        """The stack without its transforms: the values as read (`load_images`' scaling)."""
+        return dataclasses.replace(self, transforms=(), channels=None)
+
     def grey(self) -> BandedStack:
         """`to_grey` of a colour stack (itself for a grey one)."""
         return self.map(lambda a, _: to_grey(a), grey=True) if self.ndim == 4 else self
