@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
 
-from ..camera import Camera, pixel_views
+from ..camera import Camera
 from ..lights import is_concrete, validate
 from ..reflectance import AbstractReflectanceMap
 from . import _validate as valid
@@ -120,8 +120,8 @@ def solve(
       usable observations. ``"table"``: per pixel the better (lower reduced cost) of that
       and the map's inverse-Lambertian table, which undoes the distortion a forescatter
       lobe puts into the Lambertian estimate (see [`jaxps.solver._start`]; ~40 % fewer
-      LM iterations for eq. 12; the two starts are the LM loop's first trials). ``"auto"`` (default): ``"lambertian"`` for Lambertian
-      maps, else ``"table"``.
+      LM iterations for eq. 12; the two starts are the LM loop's first trials).
+      ``"auto"`` (default): ``"lambertian"`` for Lambertian maps, else ``"table"``.
     - ``shadow_threshold``: observations ≤ this are dropped as shadowed (default
       ``1e-3 × max(images)``).
     - ``saturation``: observations ≥ this are dropped as saturated. ``"auto"`` (default):
@@ -219,7 +219,7 @@ def solve(
             "e.g. jaxps.reflectance.tagare_eq12()"
         )
     images, lights, shape, mask_flat, imax_flat, dtype = _prepare(images, lights, imax, mask)
-    views = _views(camera, shape, dtype, views)  # camera (issue 15): (N, 3) or None
+    views = valid.views(camera, shape, dtype, views)  # (N, 3), or None: orthographic
     thr = valid.threshold("shadow_threshold", shadow_threshold, allow_zero=True)
     sat_mask = valid.saturation_mask(saturation, images, lights.shape[0], shape)
     sat = None if sat_mask is not None else valid.saturation(saturation, images)
@@ -274,29 +274,6 @@ def solve(
         int(min_lights), shape, backend, chunk_size, progress, devices, dtype,
         None if views is None else np.asarray(views), distributed, sink,
     )
-
-
-def _views(camera, shape, dtype, views=None):
-    """Per-pixel view vectors ``(N, 3)`` of ``camera`` for the pixel ``shape``, in ``dtype``;
-    ``None`` without a camera or for an orthographic one (nothing per pixel then). Or the
-    given ``views`` ``(*S, 3)`` (unit vectors towards the camera), e.g. of a subsample of
-    an image's pixels."""
-    if views is not None:
-        if camera is not None:
-            raise ValueError("solve: give camera= or views=, not both")
-        v = jnp.asarray(views, dtype)
-        if tuple(v.shape) != tuple(shape) + (3,):
-            raise ValueError(f"solve: views must have shape {tuple(shape) + (3,)} (one unit "
-                             f"view vector per pixel), got {tuple(v.shape)}")
-        if is_concrete(v):
-            vn = np.asarray(v, np.float64)
-            if not np.all(np.isfinite(vn)) or np.any(np.abs(np.linalg.norm(vn, axis=-1) - 1)
-                                                     > 1e-3) or np.any(vn[..., 2] <= 0):
-                raise ValueError("solve: views must be finite unit vectors towards the camera "
-                                 "(v_z > 0), e.g. Camera.view_vectors(shape)")
-        return v.reshape(-1, 3)
-    v = pixel_views(camera, shape, dtype, "solve", "images of shape (K, H, W)")
-    return None if v is None else v.reshape(-1, 3)
 
 
 def _prepare(images, lights, imax, mask):

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..camera import pixel_views
 from ..lights import is_concrete
 
 __all__ = ["MIN_RIG_CONDITION", "check_rig", "boolean_mask", "integer", "threshold",
@@ -142,3 +143,26 @@ def check_devices(devices):
             f"{devices!r}"
         )
     return devs
+
+
+def views(camera, shape, dtype, views=None):
+    """Per-pixel view vectors ``(N, 3)`` of ``camera`` for the pixel ``shape``, in ``dtype``;
+    ``None`` without a camera or for an orthographic one (nothing per pixel then). Or the
+    given ``views`` ``(*S, 3)`` (unit vectors towards the camera), e.g. of a subsample of
+    an image's pixels."""
+    if views is not None:
+        if camera is not None:
+            raise ValueError("solve: give camera= or views=, not both")
+        v = jnp.asarray(views, dtype)
+        if tuple(v.shape) != tuple(shape) + (3,):
+            raise ValueError(f"solve: views must have shape {tuple(shape) + (3,)} (one unit "
+                             f"view vector per pixel), got {tuple(v.shape)}")
+        if is_concrete(v):
+            vn = np.asarray(v, np.float64)
+            if not np.all(np.isfinite(vn)) or np.any(np.abs(np.linalg.norm(vn, axis=-1) - 1)
+                                                     > 1e-3) or np.any(vn[..., 2] <= 0):
+                raise ValueError("solve: views must be finite unit vectors towards the camera "
+                                 "(v_z > 0), e.g. Camera.view_vectors(shape)")
+        return v.reshape(-1, 3)
+    v = pixel_views(camera, shape, dtype, "solve", "images of shape (K, H, W)")
+    return None if v is None else v.reshape(-1, 3)
