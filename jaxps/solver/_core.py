@@ -30,7 +30,7 @@ from ._noise import poor_fit
 from ._options import SolverOptions
 from ._problem import Problem, normal_from_gradient
 from ._robust import RELATIVE_FLOOR, inlier_weights, reclassify, robust_start
-from ._start import lambertian_start, starting_gradients
+from ._start import starting_gradients
 from ._status import Status
 from ._uncertainty import uncertainty
 
@@ -152,8 +152,7 @@ def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: Sol
     base_problem = problem
     inl0 = None
     if opts.robust:
-        p_r, q_r, inl0 = robust_start(problem, opts.robust_threshold, floor, min_keep,
-                                      lambertian_start)
+        p_r, q_r, inl0 = robust_start(problem, opts.robust_threshold, floor, min_keep)
         problem = inlier_weights(problem, problem.sw, inl0)
     p0, q0, pt, qt = starting_gradients(problem, opts.init, table=table)
     if opts.robust:

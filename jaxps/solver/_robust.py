@@ -38,9 +38,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._xla import order_statistic, row_reduce
+from .._xla import materialize, order_statistic, paired_sums, row_reduce, rowsum
 from ..reflectance import Lambertian
 from ._evaluate import model_rows
+from ._lambertian import adjugate3_sym_entries
 from ._problem import Problem
 
 #: IRLS rounds of the robust Lambertian start.
@@ -64,43 +65,72 @@ def classify(e, usable, threshold, floor, min_keep):
     a = jnp.abs(e)
     n = row_reduce(usable.astype(jnp.int32), jnp.add, 0)
     med = order_statistic(a, usable, jnp.maximum((n + 1) // 2, 1))  # the median (upper)
-    sigma = jnp.maximum(1.4826 * med, floor)
-    keep = order_statistic(a, usable, jnp.minimum(n, min_keep))
-    cut = jnp.maximum(threshold * sigma, keep)
-    return usable & (a <= cut)
+    cut = threshold * jnp.maximum(1.4826 * med, floor)
+    inl = usable & (a <= cut)
+    # The smallest residuals kept only where the cut leaves too few: a second order
+    # statistic (~5 ms of a K = 50, 16 384-pixel chunk) only when some pixel needs it.
+    rank = jnp.minimum(n, min_keep)
+    short = row_reduce(inl.astype(jnp.int32), jnp.add, 0) < rank
+    keep = jax.lax.cond(jnp.any(short), lambda: order_statistic(a, usable, rank),
+                        lambda: jnp.zeros_like(cut))
+    return inl | (usable & (a <= keep))
 
 
-def lambertian_projection(problem: Problem, r, w):
-    """Albedo of the Lambertian rows ``r (K, N)`` by weighted least squares on ``w``."""
-    num = row_reduce(w * r * problem.rows(), jnp.add, 0.0)
-    den = row_reduce(w * r * r, jnp.add, 0.0)
-    return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
+def robust_start(problem: Problem, threshold, floor, min_keep):
+    r"""Step 1 of the module docs: ``(p0, q0, inliers (K, N))``. The albedo-scaled normal
+    $b = \rho n$ of the Lambertian model $\max(i_l^\top b, 0)$ is fitted by
+    ``ROBUST_START_PASSES`` rounds of weighted least squares $b = (\sum_l w_l i_l
+    i_l^\top)^{-1} \sum_l w_l I_l i_l$, the first with the problem's weights ($w_l =
+    \sqrt{w}_l^2$), then $w_l = \sqrt{w}_l^2 / \max(|e_l|, \delta)$ with the residuals of the
+    previous round (Wu et al. 2010's IRLS for the L1 fit); each round is one fold over the
+    light blocks that forms the residuals, the weights and the normal equations together."""
+    zero = jnp.zeros(problem.n_pixels, problem.dtype)
 
+    def round_(j, b):
+        def block(acc, args, lights, images, sw, wi):
+            b0, b1, b2, irls = args
+            col = [lights[:, i : i + 1] for i in range(3)]
+            e = jnp.maximum(col[0] * b0 + col[1] * b1 + col[2] * b2, 0.0) - images
+            w = sw * sw
+            w = jnp.where(irls, w / jnp.maximum(jnp.abs(e), floor), w)
+            wI = w * images
+            sums = paired_sums([
+                ((w, col[0] * col[0]), (w, col[0] * col[1])),
+                ((w, col[0] * col[2]), (w, col[1] * col[1])),
+                ((w, col[1] * col[2]), (w, col[2] * col[2])),
+                ((wI, col[0]), (wI, col[1])),
+            ])
+            flat = [v for pair in sums for v in pair] + [materialize(rowsum(wI * col[2]))]
+            return tuple(a + v for a, v in zip(acc, flat))
 
-def robust_start(problem: Problem, threshold, floor, min_keep, start_fn):
-    """Step 1 of the module docs: ``(p0, q0, inliers (K, N))``; ``start_fn(problem)`` is
-    the Lambertian least-squares start (`jaxps.solver._start.lambertian_start`), which
-    weighs the observations by the problem's squared weights."""
+        irls = j > 0  # round 0: the problem's weights
+        m00, m01, m02, m11, m12, m22, r0, r1, r2 = problem.fold(block, (*b, irls), (zero,) * 9)
+        (c00, c01, c02, c11, c12, c22), det = adjugate3_sym_entries(m00, m01, m02, m11, m12,
+                                                                    m22)
+        scale = (m00 + m11 + m22) / 3.0
+        good = jnp.abs(det) > 1e-6 * scale**3  # as solve3x3_sym
+        inv = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
+        new = (c00 * r0 + c01 * r1 + c02 * r2, c01 * r0 + c11 * r1 + c12 * r2,
+               c02 * r0 + c12 * r1 + c22 * r2)
+        return tuple(jnp.where(good, x * inv, old) for x, old in zip(new, b))
+
+    b = jax.lax.fori_loop(0, ROBUST_START_PASSES + 1, round_, (zero, zero, zero))
+    shading = model_rows(Lambertian(), problem.real_lights, *_gradient(b))
+    rho = jnp.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
     usable = problem.rows(problem.sw) > 0
-    lam = Lambertian()
-
-    def residual(p, q, w):
-        r = model_rows(lam, problem.real_lights, p, q)
-        return r * lambertian_projection(problem, r, w) - problem.rows()
-
-    def body(_, carry):
-        p, q, w = carry
-        e = residual(p, q, w)
-        w = jnp.where(usable, 1.0 / jnp.maximum(jnp.abs(e), floor), 0.0)
-        w = w / jnp.maximum(row_reduce(w, jnp.maximum, 0.0), 1e-30)  # scale-free, in [0, 1]
-        p, q = start_fn(problem.with_weights(problem.blocks(_padded(jnp.sqrt(w), problem))))
-        return p, q, w
-
-    p, q = start_fn(problem)
-    w0 = usable.astype(problem.dtype)
-    p, q, w = jax.lax.fori_loop(0, ROBUST_START_PASSES, body, (p, q, w0))
-    inl = classify(residual(p, q, w), usable, threshold, floor, min_keep)
+    inl = classify(shading * rho - problem.rows(), usable, threshold, floor, min_keep)
+    p, q = _gradient(b)
     return p, q, inl
+
+
+def _gradient(b):
+    """The gradients ``(p, q)`` of the normal along ``b`` (kept visible and away from
+    grazing, zenith <= ~80°, as `jaxps.solver._start.lambertian_start`; the camera axis
+    where ``b`` is 0)."""
+    b0, b1, b2 = b
+    unset = (b0 == 0) & (b1 == 0) & (b2 == 0)
+    nz = jnp.maximum(b2, 0.18 * jnp.sqrt(b0 * b0 + b1 * b1) + 1e-30)
+    return jnp.where(unset, 0.0, -b0 / nz), jnp.where(unset, 0.0, -b1 / nz)
 
 
 def _padded(rows, problem: Problem):
