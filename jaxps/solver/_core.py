@@ -17,14 +17,15 @@ I_max); I_max, the residual and their uncertainties are returned in the images' 
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .._xla import row_reduce, scale_pow2
 from ._cascade import run_pass, solve_phases
-from ._evaluate import model_rows
+from ._evaluate import evaluate, model_rows
 from ._implicit import implicit_solution
-from ._lm import LMState
+from ._lm import LMState, next_step_negligible, polish
 from ._multistart import compare, second_starts, whole_chunk
 from ._noise import poor_fit
 from ._options import SolverOptions
@@ -84,9 +85,24 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         # that had not converged): the others keep their solution, cost and sums, which
         # belong to the same weights (clean K = 50 data: the second pass then has almost
         # nothing to do).
-        redo = first | changed | ~prev.done
-        st0 = LMState.start(prob, prev.p, prev.q, jnp.where(first, start.s, prev.s))
-        st0 = prev.where(redo, st0)
+        # A pixel whose inliers changed is re-solved from its solution, evaluated once under
+        # the new weights: where the next Gauss-Newton step from there is negligible (the
+        # LM loop's own look-ahead test) it is converged as it is, and only polished (eq.
+        # 12, clean K = 50: the lobe's observations come back here for ~80 % of the pixels,
+        # whose re-solve cost ~30 % of the robust solve).
+        def verified():
+            s, cost, sums = evaluate(prob, prev.p, prev.q, prev.s)
+            st = LMState.start(prob, prev.p, prev.q, s, cost, sums)
+            ok = changed & prev.done & jnp.isfinite(cost) & next_step_negligible(
+                prob, prev.p, prev.q, s, cost, sums, opts.xtol, opts.xtol_std)
+            kept = polish(prob, eqx.tree_at(lambda x: x.done, st, ok), ok, opts.xtol)
+            kept = eqx.tree_at(lambda x: x.iters, kept, prev.iters)
+            return ok, st.where(ok, kept)
+
+        kept, st_pass = jax.lax.cond(
+            first, lambda: (none, LMState.start(prob, prev.p, prev.q, start.s)), verified)
+        redo = first | (changed & ~kept) | ~prev.done
+        st0 = prev.where(redo | kept, st_pass)
         trials = None if nan is None else tuple(
             jnp.where(first, t, n) for t, n in zip(start_trials, nan))
         sec = None if second is None else (lambda main: second(main) & first)

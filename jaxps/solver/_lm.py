@@ -134,10 +134,10 @@ def levenberg_marquardt(
 
     **Forced trials** (the choice of a start among candidates, in the loop's own single
     evaluation): with ``trials = (tp, tq)``, ``(M, N)`` candidate gradients, and
-    ``n_trials ≤ M`` (may be traced), iterations ``1 … n_trials`` take candidate
-    ``it − 1`` as their trial point instead of an LM step; it is kept where its cost is
-    lower (NaN candidates never are). ``state`` is then fresh, so iteration 0 evaluates its
-    own point: the loop starts from the cheapest of the state's point and the candidates.
+    ``n_trials ≤ M`` (may be traced), iterations ``1 … n_trials`` of the pixels whose state
+    is fresh take candidate ``it − 1`` as their trial point instead of an LM step; it is
+    kept where its cost is lower (NaN candidates never are). Iteration 0 evaluates a fresh
+    state's own point: the loop starts from the cheapest of that point and the candidates.
     Neither these evaluations nor that of a fresh start count as iterations or against
     ``n_iter``. Returns the final state.
     """
@@ -145,13 +145,8 @@ def levenberg_marquardt(
     tiny = jnp.finfo(dtype).tiny
     if ftol is None:
         ftol = 1e-10 if dtype == jnp.float64 else 1e-5
-    n_obs, scale = problem.n_obs, problem.brightness
-    n_par = 2 if problem.normalized else 3
-    dof = n_obs - n_par
-    # The statistical test needs a residual that estimates the noise: with fewer than 4
-    # degrees of freedom (e.g. 3 lights) it would stop pixels that are still far from
-    # their minimum, so it is off there (sigma2_factor = 0).
-    sigma2_factor = jnp.where(dof >= 4, 2.0 / jnp.maximum(dof, 1.0), 0.0)
+    scale = problem.brightness
+    sigma2_factor = _sigma2_factor(problem)
     floor = jnp.asarray(jnp.finfo(dtype).eps, dtype) ** 2 * (scale + tiny)
     round_off = 8.0 * jnp.finfo(dtype).eps
     if trials is None:
@@ -194,7 +189,7 @@ def levenberg_marquardt(
         forced = jnp.zeros_like(done)
         if trials is not None:  # a candidate start as the trial (iterations 1 … n_trials)
             j = jnp.clip(it - 1, 0, trials[0].shape[0] - 1)
-            forced = ((it >= 1) & (it <= n_trials)) & ~done
+            forced = ((it >= 1) & (it <= n_trials)) & ~done & starting
             p_t = jnp.where(forced, trials[0][j], p_t)
             q_t = jnp.where(forced, trials[1][j], q_t)
             fresh = fresh & ~forced
@@ -232,13 +227,8 @@ def levenberg_marquardt(
         # statistically, by the rule above (noisy pixels save the pass that would only
         # confirm it), or below ``xtol`` radians (noise-free ones; that step is then taken
         # after the loop, `polish`).
-        a_t, b_t, c_t, h0, h1 = reduced_normal_equations(sums_t, s_t, problem.normalized)
-        f0, f1, det_t = gauss_newton(a_t, b_t, c_t, h0, h1)
-        next_sq = f0 * f0 + f1 * f1
-        metric_t = 1.0 / (1.0 + p_t * p_t + q_t * q_t)  # squared bound on |dn/dg| at the trial
-        next_small = (next_sq <= (stol * stol) * variance(cost_t, a_t, c_t, det_t)) | (
-            next_sq * metric_t <= xtol * xtol)
-        newly = newly | (accept & (det_t > 0) & next_small & (st.lam < 1.0) & ~fresh)
+        next_small = next_step_negligible(problem, p_t, q_t, s_t, cost_t, sums_t, xtol, stol)
+        newly = newly | (accept & next_small & (st.lam < 1.0) & ~fresh)
         lam = jnp.where(accept, jnp.maximum(st.lam * 0.3, 1e-9), jnp.minimum(st.lam * 5.0, 1e9))
         return LMState(
             p=jnp.where(taken, p_t, st.p),
@@ -267,6 +257,29 @@ def levenberg_marquardt(
         _, out = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body(c[0], c[1])), (0, state))
     out = eqx.tree_at(lambda st: st.done, out, out.done | (out.cost <= floor))
     return polish(problem, out, out.done & ~state.done, xtol)
+
+
+def _sigma2_factor(problem: Problem):
+    r"""$2/(n - P)$, the factor of $\sigma^2 = 2C/(n - P)$ per pixel. The statistical test
+    needs a residual that estimates the noise: with fewer than 4 degrees of freedom (e.g. 3
+    lights) it would stop pixels that are still far from their minimum, so it is off there
+    (0)."""
+    dof = problem.n_obs - (2 if problem.normalized else 3)
+    return jnp.where(dof >= 4, 2.0 / jnp.maximum(dof, 1.0), 0.0)
+
+
+def next_step_negligible(problem: Problem, p, q, s, cost, sums, xtol, stol):
+    r"""The look-ahead test of the module docs at the point ``p, q`` (with its ``s``, ``cost``
+    and Gauss–Newton ``sums``), per pixel: the Gauss–Newton step $f = A^{-1}h$ from there is
+    below ``stol`` standard deviations of the gradient ($|f|^2 \le$ ``stol``$^2 \sigma^2
+    \mathrm{tr}(A^{-1})$) or rotates the normal by less than ``xtol`` radians, and $A$ is
+    regular."""
+    a, b, c, h0, h1 = reduced_normal_equations(sums, s, problem.normalized)
+    f0, f1, det = gauss_newton(a, b, c, h0, h1)
+    next_sq = f0 * f0 + f1 * f1
+    metric2 = 1.0 / (1.0 + p * p + q * q)  # squared bound on |dn/dg|
+    var_g = _sigma2_factor(problem) * cost * (a + c) / jnp.where(det > 0, det, jnp.inf)
+    return (det > 0) & ((next_sq <= (stol * stol) * var_g) | (next_sq * metric2 <= xtol * xtol))
 
 
 def polish(problem: Problem, st: LMState, newly, xtol) -> LMState:
