@@ -92,7 +92,8 @@ def robust_start(problem: Problem, threshold, floor, min_keep):
             col = [lights[:, i : i + 1] for i in range(3)]
             e = jnp.maximum(col[0] * b0 + col[1] * b1 + col[2] * b2, 0.0) - images
             w = sw * sw
-            w = jnp.where(irls, w / jnp.maximum(jnp.abs(e), floor), w)
+            # stored once: each of the sums' loops below would recompute it
+            w = materialize(jnp.where(irls, w / jnp.maximum(jnp.abs(e), floor), w))
             wI = w * images
             sums = paired_sums([
                 ((w, col[0] * col[0]), (w, col[0] * col[1])),
