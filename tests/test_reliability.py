@@ -323,6 +323,29 @@ def test_robust_keeps_clean_observations(scene):
     np.testing.assert_array_equal(np.asarray(res.n_inliers), inl.sum(axis=0))
 
 
+def test_robust_reclassified_pixels_report_their_inliers_fit(scene):
+    """The reclassification pass keeps a pixel whose inliers changed at its solution when the
+    next Gauss-Newton step is negligible: its residual is then that of the new inliers (the
+    cost evaluated under the new weights), with 1 % noise as well."""
+    s, lights, rmap, images = scene
+    rng = np.random.default_rng(11)
+    noisy = np.maximum(images + 0.01 * rng.standard_normal(images.shape) * s.mask, 0.0)
+    for data in (images, noisy.astype(np.float32)):
+        res = jaxps.solve(data, lights, rmap, mask=s.mask, robust=True)
+        inl = np.asarray(res.inliers)
+        n = np.asarray(res.normals)
+        model = np.asarray(jaxps.render(n, lights, rmap, mask=s.mask))
+        e = np.asarray(res.imax) * model - data
+        ok = np.asarray(res.ok)
+        own = np.sqrt(np.sum(np.where(inl, e * e, 0.0), axis=0) / np.maximum(inl.sum(0), 1))
+        np.testing.assert_allclose(np.asarray(res.residual)[ok], own[ok], rtol=2e-2,
+                                   atol=1e-6)
+        assert ok.sum() >= 0.97 * s.mask.sum()
+    worst, n_ok = _worst_ok_error(jaxps.solve(images, lights, rmap, mask=s.mask, robust=True),
+                                  s.normals)
+    assert n_ok == s.mask.sum() and worst < 0.01
+
+
 def test_robust_rejects_shadows_and_highlights():
     """Lambertian sphere, 20 lights, with cast-shadow-like dark and highlight-like bright
     outliers on 15 % of the observations: the robust path recovers the normals and marks

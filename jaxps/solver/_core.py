@@ -83,13 +83,12 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         prev = LMState.unpack(packed)
         # A reclassification pass solves again only the pixels whose inliers changed (or
         # that had not converged): the others keep their solution, cost and sums, which
-        # belong to the same weights (clean K = 50 data: the second pass then has almost
-        # nothing to do).
-        # A pixel whose inliers changed is re-solved from its solution, evaluated once under
-        # the new weights: where the next Gauss-Newton step from there is negligible (the
-        # LM loop's own look-ahead test) it is converged as it is, and only polished (eq.
-        # 12, clean K = 50: the lobe's observations come back here for ~80 % of the pixels,
-        # whose re-solve cost ~30 % of the robust solve).
+        # belong to the same weights. A pixel whose inliers changed is evaluated once at
+        # its solution under the new weights: where the next Gauss-Newton step from there
+        # is negligible (the LM loop's own look-ahead test) it is converged as it is, only
+        # polished; the others are re-solved from that evaluated point (eq. 12, clean,
+        # K = 50: the lobe's observations come back here for ~80 % of the pixels, whose
+        # re-solve cost ~30 % of the robust solve).
         def verified():
             s, cost, sums = evaluate(prob, prev.p, prev.q, prev.s)
             st = LMState.start(prob, prev.p, prev.q, s, cost, sums)
