@@ -51,7 +51,7 @@ def block_size(npx: int) -> int:
 
 
 def run_pass(problem: Problem, state: LMState, opts: SolverOptions, n_iter, stop_at=None,
-             trials=None, n_trials=0):
+             trials=None, n_trials=0, settle=None):
     """One solver pass from ``state`` (its point, scale, cost and sums, or a fresh start;
     the damping restarts), with optional forced trials (candidate starts, see
     `levenberg_marquardt`): the fused LM, or a vmapped library solver (which ignores
@@ -61,7 +61,7 @@ def run_pass(problem: Problem, state: LMState, opts: SolverOptions, n_iter, stop
     start = LMState.start(problem, state.p, state.q, state.s, state.cost, state.sums)
     return levenberg_marquardt(
         problem, start, n_iter=n_iter, max_rotation=opts.max_rotation, xtol=opts.xtol,
-        stol=opts.xtol_std, stop_at=stop_at, trials=trials, n_trials=n_trials,
+        stol=opts.xtol_std, stop_at=stop_at, trials=trials, n_trials=n_trials, settle=settle,
     )
 
 
@@ -111,7 +111,8 @@ def empty_state(like: LMState) -> LMState:
 
 
 def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, n_iter,
-                 refine_steps, start_trials=None, second=None, whole: bool = False):
+                 refine_steps, start_trials=None, second=None, whole: bool = False,
+                 settle=None):
     """Phases 0–3 of the module docs: ``(main, alt, sel2)``.
 
     ``start``: the (fresh) starting state of every pixel; ``start_trials``: ``None`` or
@@ -119,7 +120,9 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
     ``second``: ``None`` (no safeguard) or ``second(main) -> sel2``, the pixels that get a
     second start (from the best of `jaxps.solver._multistart.alternative_trials`);
     ``whole``: whether all active pixels get one (then phase 2 stops early and phase 3
-    runs)."""
+    runs); ``settle``: ``None`` or a bool scalar (may be traced), `levenberg_marquardt`'s:
+    a restart from solutions (fresh starts already converged stop at their evaluation, and
+    ``start_trials`` are not tried)."""
     from ._multistart import N_TRIALS, alternative_trials, few_observations
 
     npx = problem.n_pixels
@@ -147,7 +150,8 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
             if m0:
                 tp = nan.at[:m0].set(get(start_trials[0]))
                 tq = nan.at[:m0].set(get(start_trials[1]))
-            return src, (tp, tq), jnp.where(phase == 0, m0, 0).astype(jnp.int32)
+            on = phase == 0 if settle is None else (phase == 0) & ~settle
+            return src, (tp, tq), jnp.where(on, m0, 0).astype(jnp.int32)
 
         if second is None:
             return first()
@@ -192,7 +196,7 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
             stop = jnp.where(first & ((phase == 0) | whole), early, 0)
             prob = jax.lax.cond(run, lambda: problem.window(lo, size),
                                 lambda: problem.take(gi, valid))
-            new = run_pass(prob, src, opts, steps, stop, trials, n_trials)
+            new = run_pass(prob, src, opts, steps, stop, trials, n_trials, settle)
             new = eqx.tree_at(lambda st: st.iters, new, new.iters + src.iters).pack()
             # A continuation starts where the previous pass stopped and LM never increases
             # the cost, so its result is taken (a cost comparison would hinge on rounding).

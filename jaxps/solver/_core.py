@@ -17,15 +17,14 @@ I_max); I_max, the residual and their uncertainties are returned in the images' 
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .._xla import row_reduce, scale_pow2
 from ._cascade import run_pass, solve_phases
-from ._evaluate import evaluate, model_rows
+from ._evaluate import model_rows
 from ._implicit import implicit_solution
-from ._lm import LMState, next_step_negligible, polish
+from ._lm import LMState
 from ._multistart import compare, second_starts, whole_chunk
 from ._noise import poor_fit
 from ._options import SolverOptions
@@ -83,30 +82,19 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         prev = LMState.unpack(packed)
         # A reclassification pass solves again only the pixels whose inliers changed (or
         # that had not converged): the others keep their solution, cost and sums, which
-        # belong to the same weights. A pixel whose inliers changed is evaluated once at
-        # its solution under the new weights: where the next Gauss-Newton step from there
-        # is negligible (the LM loop's own look-ahead test) it is converged as it is, only
-        # polished; the others are re-solved from that evaluated point (eq. 12, clean,
-        # K = 50: the lobe's observations come back here for ~80 % of the pixels, whose
-        # re-solve cost ~30 % of the robust solve).
-        def verified():
-            s, cost, sums = evaluate(prob, prev.p, prev.q, prev.s)
-            st = LMState.start(prob, prev.p, prev.q, s, cost, sums)
-            ok = changed & prev.done & jnp.isfinite(cost) & next_step_negligible(
-                prob, prev.p, prev.q, s, cost, sums, opts.xtol, opts.xtol_std)
-            kept = polish(prob, eqx.tree_at(lambda x: x.done, st, ok), ok, opts.xtol)
-            kept = eqx.tree_at(lambda x: x.iters, kept, prev.iters)
-            return ok, st.where(ok, kept)
-
-        kept, st_pass = jax.lax.cond(
-            first, lambda: (none, LMState.start(prob, prev.p, prev.q, start.s)), verified)
-        redo = first | (changed & ~kept) | ~prev.done
-        st0 = prev.where(redo | kept, st_pass)
+        # belong to the same weights. The re-solved ones restart from their solution, and
+        # one whose next Gauss-Newton step from there is negligible under the new weights
+        # (the LM loop's own look-ahead test) converges at that first evaluation
+        # (``settle``; eq. 12, clean, K = 50: the lobe's observations come back here for
+        # ~80 % of the pixels, whose full re-solve cost ~30 % of the robust solve).
+        redo = first | changed | ~prev.done
+        st0 = LMState.start(prob, prev.p, prev.q, jnp.where(first, start.s, prev.s))
+        st0 = prev.where(redo, st0)
         trials = None if nan is None else tuple(
             jnp.where(first, t, n) for t, n in zip(start_trials, nan))
         sec = None if second is None else (lambda main: second(main) & first)
         state, alt, sel2 = solve_phases(prob, st0, active & redo, opts, n_iter,
-                                        refine_steps, trials, sec, whole)
+                                        refine_steps, trials, sec, whole, settle=~first)
         if opts.multistart:
             state, a, r = compare(prob, state, alt, sel2, opts)
             amb, rst = jnp.where(first, a, amb), jnp.where(first, r, rst)

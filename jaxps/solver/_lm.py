@@ -125,6 +125,7 @@ def levenberg_marquardt(
     stop_at=None,
     trials=None,
     n_trials=0,
+    settle=None,
 ) -> LMState:
     r"""Run up to ``n_iter`` LM iterations (may be traced) on all pixels from ``state``.
 
@@ -139,7 +140,10 @@ def levenberg_marquardt(
     kept where its cost is lower (NaN candidates never are). Iteration 0 evaluates a fresh
     state's own point: the loop starts from the cheapest of that point and the candidates.
     Neither these evaluations nor that of a fresh start count as iterations or against
-    ``n_iter``. Returns the final state.
+    ``n_iter``. With ``settle`` (a bool scalar, may be traced) true, a fresh start whose
+    next Gauss–Newton step is negligible at its own evaluation (the look-ahead test of the
+    module docs) converges there (a restart from a solution whose weights changed: the
+    robust reclassification). Returns the final state.
     """
     dtype = problem.dtype
     tiny = jnp.finfo(dtype).tiny
@@ -206,6 +210,7 @@ def levenberg_marquardt(
         accept = accept & ((cost_t < st.cost) | (step <= 1e3 * xtol)) & ~fresh & ~forced
         won = forced & jnp.isfinite(cost_t) & (cost_t < st.cost)  # a better candidate start
         taken = accept | won | (fresh & jnp.isfinite(cost_t))
+        own = fresh & jnp.isfinite(cost_t)  # a start evaluated at its own point
         fresh = fresh | forced  # neither counts as an iteration
         small = step <= xtol
         # Statistically negligible: an accepted Gauss-Newton-like step (lam < 1) below stol
@@ -229,6 +234,8 @@ def levenberg_marquardt(
         # after the loop, `polish`).
         next_small = next_step_negligible(problem, p_t, q_t, s_t, cost_t, sums_t, xtol, stol)
         newly = newly | (accept & next_small & (st.lam < 1.0) & ~fresh)
+        if settle is not None:
+            newly = newly | (own & next_small & settle)
         lam = jnp.where(accept, jnp.maximum(st.lam * 0.3, 1e-9), jnp.minimum(st.lam * 5.0, 1e9))
         return LMState(
             p=jnp.where(taken, p_t, st.p),

@@ -21,12 +21,12 @@ observation the map explains (a highlight of the map's lobe) stays an inlier:
 3. **Reclassify** with the map: the residuals $e_l = I_{\max} R(i_l, n) - I_l$ of *all*
    usable observations at the solution, the same MAD rule, then solve again from the
    solution; ``robust_passes`` times. A pixel whose inliers did not change keeps its
-   solution; one whose inliers changed is evaluated at its solution under the new weights
-   and kept there (polished) when the LM loop's look-ahead test holds (the next
-   Gauss–Newton step is negligible: `jaxps.solver._lm.next_step_negligible`), else solved
-   again from that evaluated point. (Eq. 12, clean, K = 50: the start drops the lobe's
-   observations of ~80 % of the pixels and this step takes them back; re-solving those
-   pixels cost ~30 % of the robust solve.)
+   solution; one whose inliers changed restarts from it, and converges at that first
+   evaluation under the new weights when the LM loop's look-ahead test holds there (the
+   next Gauss–Newton step is negligible: `jaxps.solver._lm.next_step_negligible`;
+   ``settle`` of `jaxps.solver._lm.levenberg_marquardt`). (Eq. 12, clean, K = 50: the start
+   drops the lobe's observations of ~80 % of the pixels and this step takes them back;
+   re-solving those pixels in full cost ~30 % of the robust solve.)
 
 Cost (K = 50, 16 384 pixels, eq. 12, noise-free; ``benchmarks/bench_solver.py --robust``):
 ~2.5–3× the plain solve — the start (nine least-squares rounds, each one fold over the
