@@ -50,11 +50,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._xla import materialize, order_statistic, paired_sums, row_reduce, rowsum
+from .._xla import materialize, order_statistic, row_reduce
 from ..reflectance import Lambertian
 from ._evaluate import model_rows
-from ._lambertian import adjugate3_sym_entries
 from ._problem import Problem
+from ._start import adjugate_solution, normal_equation_sums, visible_gradient
 
 #: IRLS rounds of the robust Lambertian start.
 ROBUST_START_PASSES = 8
@@ -106,44 +106,28 @@ def robust_start(problem: Problem, threshold, floor, min_keep):
             w = sw * sw
             # stored once: each of the sums' loops below would recompute it
             w = materialize(jnp.where(irls, w / jnp.maximum(jnp.abs(e), floor), w))
-            wI = w * images
-            sums = paired_sums([
-                ((w, col[0] * col[0]), (w, col[0] * col[1])),
-                ((w, col[0] * col[2]), (w, col[1] * col[1])),
-                ((w, col[1] * col[2]), (w, col[2] * col[2])),
-                ((wI, col[0]), (wI, col[1])),
-            ])
-            flat = [v for pair in sums for v in pair] + [materialize(rowsum(wI * col[2]))]
-            return tuple(a + v for a, v in zip(acc, flat))
+            return tuple(a + v for a, v in zip(acc, normal_equation_sums(lights, w,
+                                                                         w * images)))
 
         irls = j > 0  # round 0: the problem's weights
-        m00, m01, m02, m11, m12, m22, r0, r1, r2 = problem.fold(block, (*b, irls), (zero,) * 9)
-        (c00, c01, c02, c11, c12, c22), det = adjugate3_sym_entries(m00, m01, m02, m11, m12,
-                                                                    m22)
-        scale = (m00 + m11 + m22) / 3.0
-        good = jnp.abs(det) > 1e-6 * scale**3  # as solve3x3_sym
+        x, det, good = adjugate_solution(*problem.fold(block, (*b, irls), (zero,) * 9))
         inv = jnp.where(good, 1.0 / jnp.where(good, det, 1.0), 0.0)
-        new = (c00 * r0 + c01 * r1 + c02 * r2, c01 * r0 + c11 * r1 + c12 * r2,
-               c02 * r0 + c12 * r1 + c22 * r2)
-        return tuple(jnp.where(good, x * inv, old) for x, old in zip(new, b))
+        return tuple(jnp.where(good, v * inv, old) for v, old in zip(x, b))
 
     b = jax.lax.fori_loop(0, ROBUST_START_PASSES + 1, round_, (zero, zero, zero))
-    shading = model_rows(Lambertian(), problem.real_lights, *_gradient(b))
+    p, q = _gradient(b)
+    shading = model_rows(Lambertian(), problem.real_lights, p, q)
     rho = jnp.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
     usable = problem.rows(problem.sw) > 0
     inl = classify(shading * rho - problem.rows(), usable, threshold, floor, min_keep)
-    p, q = _gradient(b)
     return p, q, inl
 
 
 def _gradient(b):
-    """The gradients ``(p, q)`` of the normal along ``b`` (kept visible and away from
-    grazing, zenith <= ~80°, as `jaxps.solver._start.lambertian_start`; the camera axis
-    where ``b`` is 0)."""
-    b0, b1, b2 = b
-    unset = (b0 == 0) & (b1 == 0) & (b2 == 0)
-    nz = jnp.maximum(b2, 0.18 * jnp.sqrt(b0 * b0 + b1 * b1) + 1e-30)
-    return jnp.where(unset, 0.0, -b0 / nz), jnp.where(unset, 0.0, -b1 / nz)
+    """The gradients ``(p, q)`` of the normal along ``b`` (`visible_gradient`; the camera
+    axis where ``b`` is 0)."""
+    unset = (b[0] == 0) & (b[1] == 0) & (b[2] == 0)
+    return tuple(jnp.where(unset, 0.0, g) for g in visible_gradient(*b))
 
 
 def _padded(rows, problem: Problem):

@@ -55,7 +55,8 @@ from ._lambertian import adjugate3_sym_entries
 from ._problem import Problem, normal_from_gradient
 
 __all__ = [
-    "lambertian_start", "inverse_lambertian_table", "host_table", "table_lookup",
+    "lambertian_start", "normal_equation_sums", "adjugate_solution", "visible_gradient",
+    "inverse_lambertian_table", "host_table", "table_lookup",
     "starting_gradients", "uses_table",
 ]
 
@@ -75,41 +76,55 @@ TABLE_MAX_CORRECTION = 0.3
 INIT_MODES = ("auto", "lambertian", "table")
 
 
-def lambertian_start(problem: Problem):
-    """Starting gradients ``(p0, q0)``, each ``(N,)``, from weighted Lambertian least
-    squares on the problem's usable observations (weights ``sw²``)."""
-    # Weighted normal equations m = Σ_l w_l l_l l_lᵀ, b = Σ_l w_l I_l l_l, folded over the
-    # light blocks, solved by the adjugate: everything elementwise over the pixels (the
-    # einsums and stacked 3×3 systems ran as single-threaded contractions and strided
-    # copies).
-    def block(acc, args, lights, images, sw, wi):
-        w = sw * sw
-        wI = sw * wi
-        col = [lights[:, i : i + 1] for i in range(3)]
-        sums = paired_sums([
-            ((w, col[0] * col[0]), (w, col[0] * col[1])),
-            ((w, col[0] * col[2]), (w, col[1] * col[1])),
-            ((w, col[1] * col[2]), (w, col[2] * col[2])),
-            ((wI, col[0]), (wI, col[1])),
-        ])
-        flat = [v for pair in sums for v in pair] + [materialize(rowsum(wI * col[2]))]
-        return tuple(a + v for a, v in zip(acc, flat))
+def normal_equation_sums(lights, w, wI):
+    r"""The weighted Lambertian normal equations of one light block, summed over its ``B``
+    lights: $m = \sum_l w_l i_l i_l^\top$ (the six entries ``m00, m01, m02, m11, m12,
+    m22``) and $r = \sum_l w_l I_l i_l$ (``r0, r1, r2``), each ``(N,)``, from ``lights
+    (B, 3)``, weights ``w`` and weighted images ``wI = w I``, each ``(B, N)``. Elementwise
+    over the pixels (the einsums and stacked 3×3 systems ran as single-threaded contractions
+    and strided copies)."""
+    col = [lights[:, i : i + 1] for i in range(3)]
+    sums = paired_sums([
+        ((w, col[0] * col[0]), (w, col[0] * col[1])),
+        ((w, col[0] * col[2]), (w, col[1] * col[1])),
+        ((w, col[1] * col[2]), (w, col[2] * col[2])),
+        ((wI, col[0]), (wI, col[1])),
+    ])
+    return tuple(v for pair in sums for v in pair) + (materialize(rowsum(wI * col[2])),)
 
-    zero = jnp.zeros(problem.n_pixels, problem.dtype)
-    m00, m01, m02, m11, m12, m22, b0, b1, b2 = problem.fold(block, (), (zero,) * 9)
+
+def adjugate_solution(m00, m01, m02, m11, m12, m22, r0, r1, r2):
+    """``(x, det, good)`` for the symmetric 3×3 system ``m x = r`` (entries ``(N,)``):
+    ``x = adj(m) r`` (three ``(N,)``; ``det · m⁻¹ r``), the determinant, and where the
+    system is regular (as `solve3x3_sym`)."""
     (c00, c01, c02, c11, c12, c22), det = adjugate3_sym_entries(m00, m01, m02, m11, m12, m22)
     scale = (m00 + m11 + m22) / 3.0
-    good = jnp.abs(det) > 1e-6 * scale**3  # as solve3x3_sym
-    x0 = c00 * b0 + c01 * b1 + c02 * b2
-    x1 = c01 * b0 + c11 * b1 + c12 * b2
-    x2 = c02 * b0 + c12 * b1 + c22 * b2
-    # Only the direction matters (the 1/det scale cancels in p, q); where the system is
-    # singular, start at the camera axis. Keep the start visible and away from grazing
-    # (zenith <= ~80°).
-    sign = jnp.where(det < 0, -1.0, 1.0)
-    x0, x1, x2 = (jnp.where(good, sign * x, v) for x, v in ((x0, 0.0), (x1, 0.0), (x2, 1.0)))
+    good = jnp.abs(det) > 1e-6 * scale**3
+    x = (c00 * r0 + c01 * r1 + c02 * r2, c01 * r0 + c11 * r1 + c12 * r2,
+         c02 * r0 + c12 * r1 + c22 * r2)
+    return x, det, good
+
+
+def visible_gradient(x0, x1, x2):
+    """The gradients ``(p, q)`` of the normal along ``(x0, x1, x2)``, kept visible and away
+    from grazing (zenith <= ~80°)."""
     nz = jnp.maximum(x2, 0.18 * jnp.sqrt(x0 * x0 + x1 * x1) + 1e-30)
     return -x0 / nz, -x1 / nz
+
+
+def lambertian_start(problem: Problem):
+    """Starting gradients ``(p0, q0)``, each ``(N,)``, from weighted Lambertian least
+    squares on the problem's usable observations (weights ``sw²``): the normal equations
+    folded over the light blocks (`normal_equation_sums`), solved by the adjugate."""
+    def block(acc, args, lights, images, sw, wi):
+        return tuple(a + v for a, v in zip(acc, normal_equation_sums(lights, sw * sw, sw * wi)))
+
+    zero = jnp.zeros(problem.n_pixels, problem.dtype)
+    x, det, good = adjugate_solution(*problem.fold(block, (), (zero,) * 9))
+    # Only the direction matters (the 1/det scale cancels in p, q); where the system is
+    # singular, start at the camera axis.
+    sign = jnp.where(det < 0, -1.0, 1.0)
+    return visible_gradient(*(jnp.where(good, sign * v, d) for v, d in zip(x, (0.0, 0.0, 1.0))))
 
 
 def _unit_xy(p, q):
