@@ -502,31 +502,28 @@ def saturation_bands(raw, grey, band_rows: int):
     gives them in memory (the same numbers). Two passes over the bands: the plateau, then
     the flags (as ``+inf`` through the transforms, which keep it) and the peaks."""
     from .solver._observations import SHADOW_FRACTION, auto_saturation, image_peak
+    from .solver._stream import merge_peak
 
     raw = raw.as_read()
-    peak, n_peak, n_valid = 0.0, 0, 0
+    acc = (0.0, 0, 0)
     for _, b in raw.bands(band_rows):
-        p, c, v = image_peak(b)
-        n_valid += v
-        peak, n_peak = (p, c) if p > peak else (peak, n_peak + c * (p == peak))
-    level = auto_saturation(peak, n_peak if n_valid else 0, n_valid, len(raw))
+        acc = merge_peak(acc, image_peak(b))
+    level = auto_saturation(*acc, len(raw))
     if not np.isfinite(level):
         return None
     flagged = grey.map_raw(lambda a, _: np.where(a >= level, np.inf, a))
     n_sat, top = 0, 0.0  # flagged count; largest unflagged valid value
-    g_peak, g_n, g_valid, lo, hi = 0.0, 0, 0, np.inf, -np.inf  # for the auto rule on grey
+    g_acc, lo, hi = (0.0, 0, 0), np.inf, -np.inf  # for the auto rule on grey
     for (_, f), (_, g) in zip(flagged.bands(band_rows), grey.bands(band_rows)):
         m = np.isposinf(f)
         n_sat += int(np.count_nonzero(m))
         with np.errstate(invalid="ignore"):
             top = max(top, float(np.max(f, where=np.isfinite(f) & (f >= 0), initial=0.0)))
-        p, c, v = image_peak(g)
-        g_valid += v
-        g_peak, g_n = (p, c) if p > g_peak else (g_peak, g_n + c * (p == g_peak))
+        g_acc = merge_peak(g_acc, image_peak(g))
         if m.any():
             lo, hi = min(lo, float(np.min(g[m]))), max(hi, float(np.max(g[m])))
-    g_level = auto_saturation(g_peak, g_n if g_valid else 0, g_valid, len(raw))
-    if n_sat == 0 or (np.isfinite(g_level) and lo == hi == g_level and g_n == n_sat):
+    g_level = auto_saturation(*g_acc, len(raw))
+    if n_sat == 0 or (np.isfinite(g_level) and lo == hi == g_level and g_acc[1] == n_sat):
         return None  # the solver's own rule drops exactly these (as in memory)
     sentinel = min(2.0 * top, float(np.finfo(grey.dtype).max)) if top > 0 else 1.0
     marked = flagged.map(lambda a, _: np.where(np.isposinf(a), np.asarray(sentinel, a.dtype),

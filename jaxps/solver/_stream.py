@@ -31,7 +31,7 @@ import numpy as np
 
 from ._observations import image_peak
 
-__all__ = ["AbstractPixelSource", "AbstractSink", "source_peak"]
+__all__ = ["AbstractPixelSource", "AbstractSink", "source_peak", "merge_peak"]
 
 
 class AbstractPixelSource(abc.ABC):
@@ -83,12 +83,19 @@ def source_peak(source: AbstractPixelSource) -> tuple[float, int, int]:
     maximum of the bands' peaks, the number of values equal to it (summed over the bands
     whose peak it is) and the number of valid values. Equal to ``image_peak`` of the
     equivalent array."""
-    peak, n_peak, n_valid = 0.0, 0, 0
+    acc = (0.0, 0, 0)
     for band in source.bands():
-        p, c, v = image_peak(np.asarray(band))
-        n_valid += v
-        if p > peak:
-            peak, n_peak = p, c
-        elif p == peak:
-            n_peak += c
+        acc = merge_peak(acc, image_peak(np.asarray(band)))
+    return acc
+
+
+def merge_peak(acc, band):
+    """Two ``image_peak`` triples ``(peak, n_at_peak, n_valid)`` of disjoint parts of an
+    image as the triple of their union (``acc`` may start as ``(0.0, 0, 0)``)."""
+    (peak, n_peak, n_valid), (p, c, v) = acc, band
+    if p > peak:
+        peak, n_peak = p, c
+    elif p == peak:
+        n_peak += c
+    n_valid += v
     return peak, (n_peak if n_valid else 0), n_valid
