@@ -149,8 +149,13 @@ def levenberg_marquardt(
     tiny = jnp.finfo(dtype).tiny
     if ftol is None:
         ftol = 1e-10 if dtype == jnp.float64 else 1e-5
-    scale = problem.brightness
-    sigma2_factor = _sigma2_factor(problem)
+    n_obs, scale = problem.n_obs, problem.brightness
+    n_par = 2 if problem.normalized else 3
+    dof = n_obs - n_par
+    # The statistical test needs a residual that estimates the noise: with fewer than 4
+    # degrees of freedom (e.g. 3 lights) it would stop pixels that are still far from
+    # their minimum, so it is off there (sigma2_factor = 0).
+    sigma2_factor = jnp.where(dof >= 4, 2.0 / jnp.maximum(dof, 1.0), 0.0)
     floor = jnp.asarray(jnp.finfo(dtype).eps, dtype) ** 2 * (scale + tiny)
     round_off = 8.0 * jnp.finfo(dtype).eps
     if trials is None:
@@ -210,7 +215,7 @@ def levenberg_marquardt(
         accept = accept & ((cost_t < st.cost) | (step <= 1e3 * xtol)) & ~fresh & ~forced
         won = forced & jnp.isfinite(cost_t) & (cost_t < st.cost)  # a better candidate start
         taken = accept | won | (fresh & jnp.isfinite(cost_t))
-        own = fresh & jnp.isfinite(cost_t)  # a start evaluated at its own point
+        own = None if settle is None else fresh & jnp.isfinite(cost_t)  # its own point
         fresh = fresh | forced  # neither counts as an iteration
         small = step <= xtol
         # Statistically negligible: an accepted Gauss-Newton-like step (lam < 1) below stol
@@ -232,7 +237,13 @@ def levenberg_marquardt(
         # statistically, by the rule above (noisy pixels save the pass that would only
         # confirm it), or below ``xtol`` radians (noise-free ones; that step is then taken
         # after the loop, `polish`).
-        next_small = next_step_negligible(problem, p_t, q_t, s_t, cost_t, sums_t, xtol, stol)
+        a_t, b_t, c_t, h0, h1 = reduced_normal_equations(sums_t, s_t, problem.normalized)
+        f0, f1, det_t = gauss_newton(a_t, b_t, c_t, h0, h1)
+        next_sq = f0 * f0 + f1 * f1
+        metric_t = 1.0 / (1.0 + p_t * p_t + q_t * q_t)  # squared bound on |dn/dg| at the trial
+        next_small = (det_t > 0) & (
+            (next_sq <= (stol * stol) * variance(cost_t, a_t, c_t, det_t))
+            | (next_sq * metric_t <= xtol * xtol))
         newly = newly | (accept & next_small & (st.lam < 1.0) & ~fresh)
         if settle is not None:
             newly = newly | (own & next_small & settle)
@@ -264,29 +275,6 @@ def levenberg_marquardt(
         _, out = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body(c[0], c[1])), (0, state))
     out = eqx.tree_at(lambda st: st.done, out, out.done | (out.cost <= floor))
     return polish(problem, out, out.done & ~state.done, xtol)
-
-
-def _sigma2_factor(problem: Problem):
-    r"""$2/(n - P)$, the factor of $\sigma^2 = 2C/(n - P)$ per pixel. The statistical test
-    needs a residual that estimates the noise: with fewer than 4 degrees of freedom (e.g. 3
-    lights) it would stop pixels that are still far from their minimum, so it is off there
-    (0)."""
-    dof = problem.n_obs - (2 if problem.normalized else 3)
-    return jnp.where(dof >= 4, 2.0 / jnp.maximum(dof, 1.0), 0.0)
-
-
-def next_step_negligible(problem: Problem, p, q, s, cost, sums, xtol, stol):
-    r"""The look-ahead test of the module docs at the point ``p, q`` (with its ``s``, ``cost``
-    and Gauss–Newton ``sums``), per pixel: the Gauss–Newton step $f = A^{-1}h$ from there is
-    below ``stol`` standard deviations of the gradient ($|f|^2 \le$ ``stol``$^2 \sigma^2
-    \mathrm{tr}(A^{-1})$) or rotates the normal by less than ``xtol`` radians, and $A$ is
-    regular."""
-    a, b, c, h0, h1 = reduced_normal_equations(sums, s, problem.normalized)
-    f0, f1, det = gauss_newton(a, b, c, h0, h1)
-    next_sq = f0 * f0 + f1 * f1
-    metric2 = 1.0 / (1.0 + p * p + q * q)  # squared bound on |dn/dg|
-    var_g = _sigma2_factor(problem) * cost * (a + c) / jnp.where(det > 0, det, jnp.inf)
-    return (det > 0) & ((next_sq <= (stol * stol) * var_g) | (next_sq * metric2 <= xtol * xtol))
 
 
 def polish(problem: Problem, st: LMState, newly, xtol) -> LMState:

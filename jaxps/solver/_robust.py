@@ -23,8 +23,8 @@ observation the map explains (a highlight of the map's lobe) stays an inlier:
    solution; ``robust_passes`` times. A pixel whose inliers did not change keeps its
    solution; one whose inliers changed restarts from it, and converges at that first
    evaluation under the new weights when the LM loop's look-ahead test holds there (the
-   next Gauss–Newton step is negligible: `jaxps.solver._lm.next_step_negligible`;
-   ``settle`` of `jaxps.solver._lm.levenberg_marquardt`). (Eq. 12, clean, K = 50: the start
+   next Gauss–Newton step is negligible; ``settle`` of
+   `jaxps.solver._lm.levenberg_marquardt`). (Eq. 12, clean, K = 50: the start
    drops the lobe's observations of ~80 % of the pixels and this step takes them back;
    re-solving those pixels in full cost ~30 % of the robust solve.)
 
