@@ -79,8 +79,8 @@ def noise_scale(problem: Problem, first: LMState, judge: Judge):
         rms = jnp.sqrt(2.0 * first.cost / jnp.maximum(nu, 1.0))
         tested = judge.active & first.done & (nu >= 1)
         # The median of sqrt(chi2_nu / nu) is below 1 (0.67 at nu = 1): divided out.
-        rms_med = subsampled_nanmedian(scale_pow2(rms, judge.expo), tested)
-        nu_med = subsampled_nanmedian(nu.astype(rms.dtype), tested)
+        rms_med, nu_med = subsampled_nanmedian(
+            jnp.stack([scale_pow2(rms, judge.expo), nu.astype(rms.dtype)]), tested)
         fit = rms_med / jnp.sqrt(jnp.maximum(chi2_quantile_ratio(jnp.maximum(nu_med, 1.0),
                                                                  0.0), 0.1))
         sigma = jnp.minimum(jnp.where(jnp.isnan(fit), jnp.inf, fit), judge.noise_image)
@@ -165,11 +165,9 @@ def contradicted(problem: Problem, first: LMState, where, judge: Judge):
     def fn(out, idx, valid, gi):
         _, contra = consensus(judge.base.take(gi, valid), first.p[gi], first.q[gi],
                               first.s[gi], sigma[gi])
-        return out.at[idx].set(contra, mode="drop")
+        return out.at[idx].set(contra > 0.5, mode="drop")
 
-    # Counts scattered as floats (the solver's other scatters are of floats too).
-    counts = for_blocks(where, block_size(problem.n_pixels), jnp.zeros_like(sigma), fn)
-    return counts > 0.5
+    return for_blocks(where, block_size(problem.n_pixels), jnp.zeros_like(where), fn)
 
 
 def judged(problem: Problem, first: LMState, alt: LMState, sel, judge: Judge):
