@@ -123,11 +123,10 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
     runs); ``settle``: ``None`` or a bool scalar (may be traced), `levenberg_marquardt`'s:
     a restart from solutions (fresh starts already converged stop at their evaluation, and
     ``start_trials`` are not tried); the second starts (phases 2 and 3) are solved on
-    [`second_weights`][jaxps.solver._consensus.second_weights] of the block and of
+    [`second_weights`][jaxps.solver._multistart.second_weights] of the block and of
     ``second_problem`` (the same images with every usable observation; ``None``:
     ``problem``), formed per block."""
-    from ._consensus import second_weights
-    from ._multistart import N_TRIALS, alternative_trials, few_observations
+    from ._multistart import N_TRIALS, alternative_trials, few_observations, second_weights
 
     npx = problem.n_pixels
     second_problem = problem if second_problem is None else second_problem

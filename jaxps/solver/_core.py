@@ -22,11 +22,10 @@ import jax.numpy as jnp
 
 from .._xla import row_reduce, scale_pow2
 from ._cascade import run_pass, solve_phases
-from ._consensus import Judge
 from ._evaluate import model_rows
 from ._implicit import implicit_solution
 from ._lm import LMState
-from ._multistart import compare, second_starts, whole_chunk
+from ._multistart import Judge, compare, second_starts, whole_chunk
 from ._noise import poor_fit
 from ._options import SolverOptions
 from ._problem import Problem, normal_from_gradient
