@@ -279,27 +279,12 @@ def second_starts(problem: Problem, active, opts: SolverOptions, judge: Judge):
         few = few_observations(nobs, problem.normalized)
         # An observation darker than the solution's model beyond the noise: a dark one it
         # lights, or a shadow-like outlier (module docs).
-        thin = active & thin_observations(judge.base.n_obs, problem.normalized)
-        return active & (~first.done | high | few | _contradicted(problem, first, thin, judge))
+        _, contra = consensus(judge.base, first.p, first.q, first.s,
+                              noise_scale(problem, first, judge))
+        thin = thin_observations(judge.base.n_obs, problem.normalized)
+        return active & (~first.done | high | few | (thin & (contra > 0.5)))
 
     return select
-
-
-def _contradicted(problem: Problem, first: LMState, where, judge: Judge):
-    """``(N,)`` bool: the pixels where ``where`` whose solution in ``first`` has an
-    observation darker than its model by more than `SUSPECT_SIGMAS` σ (`consensus`), in
-    compacted blocks (no work where no pixel is tested: a K = 96 dome has no thin pixel,
-    and the pass over the whole chunk cost ~20 % of its solve)."""
-    from ._cascade import block_size, for_blocks
-
-    sigma = noise_scale(problem, first, judge)
-
-    def fn(out, idx, valid, gi):
-        _, contra = consensus(judge.base.take(gi, valid), first.p[gi], first.q[gi],
-                              first.s[gi], sigma[gi])
-        return out.at[idx].set(contra > 0.5, mode="drop")
-
-    return for_blocks(where, block_size(problem.n_pixels), jnp.zeros_like(where), fn)
 
 
 def _judged(problem: Problem, first: LMState, alt: LMState, sel, judge: Judge):
