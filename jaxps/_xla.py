@@ -233,8 +233,7 @@ def compact_indices(sel, size):
 
 
 def subsampled_nanmedian(values, where, target: int = 256):
-    """Median of ``values (N,)`` (or of each row of ``(M, N)``, in one reduction) over the
-    entries where ``where (N,)``, estimated on every ``N // target``-th entry (NaN if none
-    is selected)."""
-    stride = max(1, values.shape[-1] // target)
-    return jnp.nanmedian(jnp.where(where[::stride], values[..., ::stride], jnp.nan), axis=-1)
+    """Median of ``values (N,)`` over the entries where ``where``, estimated on every
+    ``N // target``-th entry (NaN if none is selected)."""
+    stride = max(1, values.shape[0] // target)
+    return jnp.nanmedian(jnp.where(where[::stride], values[::stride], jnp.nan))
