@@ -4,17 +4,16 @@ The scene is where a wrong normal can pass every residual test: the rim of a sph
 ring of lights, where most lights are shadowed and the few lit observations are dim. With
 noise, a normal tilted towards the camera with a lower I_max (it puts the shadowed lights
 in the light) fits the lit observations about as well as the right one
-(see the branch ``consensus-safeguard``). Each row solves the same rendered sphere with ``--seeds``
+(``jaxps.solver._consensus``). Each row solves the same rendered sphere with ``--seeds``
 noise draws and counts the ok pixels more than ``--bound`` degrees wrong.
 
     python benchmarks/bench_ok.py                         # 24², 8 lights at 40°, 1 % noise
     python benchmarks/bench_ok.py --noise 0.02 --seeds 20
     PYTHONPATH=/path/to/old/checkout python benchmarks/bench_ok.py   # another version
 
-Measured (this machine, 24², 12 seeds, 1 % noise, eq. 12): this tree (a1b66d9's solver)
-292 of 9106 ok pixels more than 10° wrong, the worst 51° (plain 38, robust 254); the
-consensus safeguard of the branch ``consensus-safeguard`` (not merged: its compiled chunk
-crashed XLA:CPU's compiler in the full test suite) 8 of 9167, the worst 21°.
+Measured (this machine, 24², 12 seeds, 1 % noise, eq. 12): before the consensus safeguard
+(a1b66d9) 292 of 9106 ok pixels more than 10° wrong, the worst 51°; after it 8 of 9167, the
+worst 21°.
 """
 
 from __future__ import annotations

@@ -161,6 +161,27 @@ def test_no_wrong_pixel_is_ok(scene, case):
     assert np.all(np.isfinite(np.asarray(res.normals)))
 
 
+@pytest.mark.parametrize("robust", [False, True], ids=["plain", "robust"])
+def test_noisy_rim_pixels_are_ok_only_where_right(scene, robust):
+    """1 % noise, 4 noise draws: at the sphere's rim most of the ring's lights are shadowed,
+    and a wrong normal that puts dark observations in the light (with a lower I_max) fits
+    the lit ones within the noise. The safeguard's consensus over the dark observations
+    finds the right one (before: 1 % (plain) and 5.6 % (robust) of the ok pixels were more
+    than 10° wrong, the worst 51°)."""
+    s, lights, rmap, images = scene
+    errors = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        noisy = np.maximum(images + 0.01 * rng.standard_normal(images.shape) * s.mask, 0.0)
+        res = jaxps.solve(noisy.astype(np.float32), lights, rmap, mask=s.mask, robust=robust)
+        err = np.asarray(jaxps.geometry.angular_error_deg(res.normals, s.normals))
+        errors.append(err[np.asarray(res.ok)])
+    errors = np.concatenate(errors)
+    assert errors.size > 0.97 * 4 * s.mask.sum()
+    assert np.mean(errors > 10.0) < 3e-3, np.sort(errors)[-8:]
+    assert errors.max() < 25.0
+
+
 def test_clipped_images_are_detected_as_saturated(scene):
     s, lights, rmap, images = scene
     res = jaxps.solve(np.minimum(images, 0.3), lights, rmap, mask=s.mask)

@@ -112,7 +112,7 @@ def empty_state(like: LMState) -> LMState:
 
 def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, n_iter,
                  refine_steps, start_trials=None, second=None, whole: bool = False,
-                 settle=None):
+                 settle=None, second_problem: Problem | None = None):
     """Phases 0–3 of the module docs: ``(main, alt, sel2)``.
 
     ``start``: the (fresh) starting state of every pixel; ``start_trials``: ``None`` or
@@ -122,10 +122,15 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
     ``whole``: whether all active pixels get one (then phase 2 stops early and phase 3
     runs); ``settle``: ``None`` or a bool scalar (may be traced), `levenberg_marquardt`'s:
     a restart from solutions (fresh starts already converged stop at their evaluation, and
-    ``start_trials`` are not tried)."""
+    ``start_trials`` are not tried); the second starts (phases 2 and 3) are solved on
+    [`second_weights`][jaxps.solver._consensus.second_weights] of the block and of
+    ``second_problem`` (the same images with every usable observation; ``None``:
+    ``problem``), formed per block."""
+    from ._consensus import second_weights
     from ._multistart import N_TRIALS, alternative_trials, few_observations
 
     npx = problem.n_pixels
+    second_problem = problem if second_problem is None else second_problem
     size = block_size(npx)
     refine = opts.fused and opts.refine
     early = size // 8 if refine else 0
@@ -159,7 +164,7 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
         def second_start():
             ap, aq, alt_p, alt_q = alternative_trials(
                 src, opts.restart_min_angle_deg,
-                few_observations(get(problem.n_obs), problem.normalized))
+                few_observations(get(second_problem.n_obs), problem.normalized))
             return (LMState.start(problem, ap, aq, src.s), (alt_p, alt_q),
                     jnp.asarray(N_TRIALS, jnp.int32))
 
@@ -194,8 +199,15 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
             spent = jnp.max(jnp.where(valid, src.iters, 0))
             steps = jnp.where(first, n_iter, jnp.maximum(budget - spent, 0))
             stop = jnp.where(first & ((phase == 0) | whole), early, 0)
-            prob = jax.lax.cond(run, lambda: problem.window(lo, size),
-                                lambda: problem.take(gi, valid))
+            def block_problem(pr):
+                return jax.lax.cond(run, lambda: pr.window(lo, size),
+                                    lambda: pr.take(gi, valid))
+
+            prob = block_problem(problem)
+            if second is not None:
+                prob = jax.lax.cond(
+                    phase >= 2, lambda: second_weights(prob, block_problem(second_problem)),
+                    lambda: prob)
             new = run_pass(prob, src, opts, steps, stop, trials, n_trials, settle)
             new = eqx.tree_at(lambda st: st.iters, new, new.iters + src.iters).pack()
             # A continuation starts where the previous pass stopped and LM never increases

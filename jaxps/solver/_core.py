@@ -22,6 +22,7 @@ import jax.numpy as jnp
 
 from .._xla import row_reduce, scale_pow2
 from ._cascade import run_pass, solve_phases
+from ._consensus import Judge
 from ._evaluate import model_rows
 from ._implicit import implicit_solution
 from ._lm import LMState
@@ -65,7 +66,7 @@ def _irls(problem: Problem, state, opts: SolverOptions, n_iter, robust_scale):
 
 
 def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_steps,
-                   start_trials, second, whole, floor, min_keep):
+                   start_trials, second, whole, floor, min_keep, judge):
     """Steps 2 and 3 of [`jaxps.solver._robust`] in one loop whose body (the passes, the
     safeguard) is traced once: pass 0 from the robust start on its inliers ``inl0`` with the
     start's trials and the second starts, then ``robust_passes`` passes, each on the inliers
@@ -93,10 +94,13 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         trials = None if nan is None else tuple(
             jnp.where(first, t, n) for t, n in zip(start_trials, nan))
         sec = None if second is None else (lambda main: second(main) & first)
+        # The second starts are solved on every usable observation (the start's inliers
+        # may hold only those of the first solution), and compared by consensus.
         state, alt, sel2 = solve_phases(prob, st0, active & redo, opts, n_iter,
-                                        refine_steps, trials, sec, whole, settle=~first)
+                                        refine_steps, trials, sec, whole, settle=~first,
+                                        second_problem=base)
         if opts.multistart:
-            state, a, r = compare(prob, state, alt, sel2, opts)
+            state, a, r = compare(prob, state, alt, sel2, opts, judge)
             amb, rst = jnp.where(first, a, amb), jnp.where(first, r, rst)
         # The last pass keeps its inliers (no reclassification: two order statistics and
         # a pass over the lights, ~10 % of a K = 50 robust solve).
@@ -162,18 +166,20 @@ def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: Sol
         p0, q0 = p_r, q_r
     start = LMState.start(problem, p0, q0)  # fresh: evaluated by the LM loop
     start_trials = None if pt is None else (pt[None], qt[None])  # the table start
-    second = second_starts(problem, active, opts) if opts.multistart else None
+    judge = Judge(base_problem, active, expo, noise_img, opts.noise_std)
+    second = second_starts(problem, active, opts, judge) if opts.multistart else None
     whole = whole_chunk(problem, opts)
     if opts.robust:
         problem, state, ambiguous, restarted, inl = _robust_passes(
             base_problem, inl0, start, active, opts, n_iter, refine_steps, start_trials,
-            second, whole, floor, min_keep)
+            second, whole, floor, min_keep, judge)
     else:
         state, alt, sel2 = solve_phases(problem, start, active, opts, n_iter, refine_steps,
                                         start_trials, second, whole)
         ambiguous = restarted = jnp.zeros(npx, bool)
         if opts.multistart:
-            state, ambiguous, restarted = compare(problem, state, alt, sel2, opts)
+            state, ambiguous, restarted = compare(problem, state, alt, sel2, opts,
+                                                  judge)
         inl = None
     if opts.loss != "l2":
         rs = None if opts.robust_scale is None else scaled(opts.robust_scale)

@@ -2,27 +2,38 @@ r"""The multi-start safeguard and the per-pixel ambiguity test (Theorem 6.1 seen
 
 Selected pixels get a second LM run from the best of a few alternative starts at least
 ``restart_min_angle_deg`` from the first solution (chosen by the LM loop itself: the
-candidates are its forced trials, [`jaxps.solver._lm`]). The better solution is kept
-(``restarted`` marks pixels where the second one won). If both explain the data equally
-well (costs within a factor 2, or both below the ``ambiguity_rtol`` floor) but lie more than
-``ambiguity_angle_deg`` apart, the pixel is ambiguous: two (I_max, n) explain it.
+candidates are its forced trials, [`jaxps.solver._lm`]), on the observations of the first
+run; at *thin* pixels (`_consensus.THIN_SPARE`) on every usable observation and the dark
+ones (`_consensus.second_weights`: the attached-shadow hypothesis, under which the map
+predicts them dark).
+
+**Which solution is kept**: at *thin* pixels by a consensus over the observations, the dark
+ones included, else by cost ([`jaxps.solver._consensus`]). ``restarted`` marks the pixels
+where the second solution won. If both explain the data equally well (costs within a
+factor 2 or both below the ``ambiguity_rtol`` floor, and at thin pixels consensus scores
+within half an outlier) but lie more than ``ambiguity_angle_deg`` apart, the pixel is
+ambiguous: two (I_max, n) explain it.
 
 Which pixels: all of them with K ≤ 4 lights (where Theorem 6.1's twin solutions occur) or
 with ``multistart="all"``; otherwise only suspicious ones — not converged, at most one
 usable observation more than unknowns (the other lights shadowed: a wrong normal then fits
 as exactly as the right one; measured: a 73° wrong pixel with 4 of 8 lights lit passed
-every residual test), or a cost ten times the image's typical cost both per observation
+every residual test), a cost ten times the image's typical cost both per observation
 and relative to the pixel's brightness (the local minima of sharp lobes misfit
-systematically; noise alone does not put a pixel above both). Typical = a subsampled median
-(`jaxps._xla.subsampled_nanmedian`).
+systematically; noise alone does not put a pixel above both; typical = a subsampled
+median, `jaxps._xla.subsampled_nanmedian`), or, at thin pixels, an observation darker
+than the solution's model by more than `_consensus.SUSPECT_SIGMAS` σ (a dark observation the solution
+lights, or a shadow-like outlier).
 """
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from .._xla import subsampled_nanmedian
+from ._consensus import CONSENSUS_MARGIN, Judge, contradicted, judged, thin_observations
 from ._lm import LMState
 from ._options import SolverOptions
 from ._problem import Problem, normal_from_gradient
@@ -116,7 +127,7 @@ def whole_chunk(problem: Problem, opts: SolverOptions) -> bool:
     return opts.multistart == "all" or problem.n_lights <= 4
 
 
-def second_starts(problem: Problem, active, opts: SolverOptions):
+def second_starts(problem: Problem, active, opts: SolverOptions, judge: Judge):
     """``select(main) -> sel`` for [`solve_phases`][jaxps.solver._cascade.solve_phases]: the
     pixels of the first solutions ``main`` that get a second start (module docs)."""
 
@@ -133,24 +144,41 @@ def second_starts(problem: Problem, active, opts: SolverOptions):
         # At most one observation more than unknowns: a wrong normal can fit as well as
         # the right one (as with K <= 4 lights), so the pixel is tested like those.
         few = few_observations(nobs, problem.normalized)
-        return active & (~first.done | high | few)
+        # An observation darker than the solution's model beyond the noise: a dark one it
+        # lights, or a shadow-like outlier (module docs).
+        thin = active & thin_observations(judge.base.n_obs, problem.normalized)
+        return active & (~first.done | high | few | contradicted(problem, first, thin, judge))
 
     return select
 
 
-def compare(problem: Problem, first: LMState, alt: LMState, sel, opts: SolverOptions):
+def compare(problem: Problem, first: LMState, alt: LMState, sel, opts: SolverOptions,
+            judge: Judge):
     """Keep the better of the two solutions of every selected pixel: ``(state, ambiguous,
-    restarted)`` (module docs)."""
+    restarted)`` (module docs). ``problem`` is that of the first solutions (the second
+    ones, solved on `second_weights` of it, are evaluated on it here, so that their costs and
+    sums are comparable and belong to the solution kept)."""
+    s_a, c_a, sums_a, s1, s2 = judged(problem, first, alt, sel, judge)
+    c_a = jnp.where(jnp.isfinite(alt.cost), c_a, jnp.inf)
+    alt = eqx.tree_at(lambda st: (st.s, st.cost, st.sums), alt, (s_a, c_a, sums_a))
     nobs, sq = problem.n_obs, problem.brightness
     scale = sq / jnp.maximum(nobs, 1.0)
     floor = 0.5 * nobs * (opts.ambiguity_rtol**2) * scale
     eps_rel = 1e-10 if problem.dtype == jnp.float64 else 1e-5
     # Costs closer than float resolution are ties: keep the first solution then.
     tie = 0.5 * nobs * eps_rel**2 * scale
-    better = sel & jnp.isfinite(alt.cost) & (alt.cost < first.cost * (1.0 - 1e-3) - tie)
+    cheaper = alt.cost < first.cost * (1.0 - 1e-3) - tie
+
+    # The consensus decides where it separates the two (by more than half an outlier);
+    # else the cost.
+    # (At thin pixels only: the others keep the cost rule.)
+    thin = thin_observations(judge.base.n_obs, problem.normalized)
+    tied = (jnp.abs(s2 - s1) <= CONSENSUS_MARGIN) | ~thin
+    by_consensus = thin & (s2 < s1 - CONSENSUS_MARGIN)
+    better = sel & jnp.isfinite(alt.cost) & (by_consensus | (tied & cheaper))
     c_best = jnp.minimum(first.cost, alt.cost)
     c_other = jnp.maximum(first.cost, alt.cost)
-    both_fit = c_other <= jnp.maximum(2.0 * c_best, floor)
+    both_fit = (c_other <= jnp.maximum(2.0 * c_best, floor)) & tied
     cos_apart = _dot3(normal_from_gradient(alt.p, alt.q), normal_from_gradient(first.p, first.q))
     apart = cos_apart < np.cos(np.deg2rad(opts.ambiguity_angle_deg))
     ambiguous = sel & both_fit & apart & first.done & alt.done

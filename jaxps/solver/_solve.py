@@ -17,7 +17,10 @@ Pipeline per pixel:
    Backends: ``"fused"`` (jaxps' batched LM, the default, fast), ``"optimistix"``,
    ``"jaxopt"`` (vmapped library solvers).
 4. **Safeguard** (``multistart=True``): a second LM run from the best of a few alternative
-   starts away from the first solution. The better solution is kept (``result.restarted``
+   starts away from the first solution, on its observations and the dark ones (which the
+   map must then predict dark). The solution that explains more of the observations
+   (a truncated-quadratic consensus over the usable and the dark ones,
+   [`jaxps.solver._multistart`]), else the cheaper one, is kept (``result.restarted``
    marks pixels where the restart won). If both explain the data equally well but are more
    than ``ambiguity_angle_deg`` apart, the pixel is ``AMBIGUOUS`` — this is Theorem 6.1's
    non-uniqueness seen per pixel. A locally singular Jacobian
@@ -112,9 +115,11 @@ def solve(
       backends: maximum, default 100).
     - ``multistart``: the restart safeguard and the ambiguity test. ``True`` (default,
       "auto"): every pixel gets a second start when K ≤ 4 (where Theorem 6.1's twin
-      solutions occur); with more lights only suspicious pixels (not converged, or a cost
-      ten times the image's typical cost both per observation and relative to the pixel's
-      brightness), processed in compacted blocks (no pixel is left out). ``"all"``: every
+      solutions occur); with more lights only suspicious pixels (not converged, at most
+      one observation more than unknowns, a cost ten times the image's typical cost both
+      per observation and relative to the pixel's brightness, or an observation darker
+      than the solution's model by 5 noise standard deviations), processed in compacted
+      blocks (no pixel is left out). ``"all"``: every
       pixel. ``False``: off.
     - ``init``: the starting normals. ``"lambertian"``: Lambertian least squares on the
       usable observations. ``"table"``: per pixel the better (lower reduced cost) of that
