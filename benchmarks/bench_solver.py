@@ -24,7 +24,7 @@ after jaxps' own calls (before any baseline ran). Measure on an idle machine.
     python benchmarks/bench_solver.py --entry-points       # first-call compile of the API
     python benchmarks/bench_solver.py --other-size         # a second solve on a new size
 
-jaxps compiles its own core with ``xla_cpu_prefer_vector_width=512`` on AVX-512 CPUs
+jaxps compiles its own core with ``xla_cpu_prefer_vector_width=512`` on CPU
 (``jaxps._xla.CPU_COMPILER_OPTIONS``); the baselines run with XLA's defaults, as a user
 would run them.
 """

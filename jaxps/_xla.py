@@ -16,7 +16,7 @@ row below gains nothing (measured); the other rows were not all measured again t
 | [`order_statistic`][] | sorts a ``(50, 16 384)`` array along the lights in 96–105 ms (either axis; ``top_k``: 36 ms) | 11 ms: bisection on the value, 20 counting passes |
 | [`row_reduce`][] | a float ``max`` or ``sum`` over the short leading axis of a ``(K, N)`` array goes to a library kernel: 3.2 / 8.3 ms for ``(8, 65 536)`` | 0.14 ms (elementwise over the rows) |
 | [`scale_pow2`][] | flushes subnormals to zero and may divide by multiplying with the reciprocal, so ``x / y`` is 0 for ``y`` ≳ 2¹²⁶ in float32 (measured: images × 10³⁸ became all zeros) | exact scaling by powers of two for any finite scale |
-| [`CPU_COMPILER_OPTIONS`][] | prefers 256-bit vectors | 512-bit vectors: 10–20 % per LM iteration (AVX-512 hosts only, [`host_has_avx512`][]) |
+| [`CPU_COMPILER_OPTIONS`][] | prefers 256-bit vectors | 512-bit vectors: 10–20 % per LM iteration |
 
 Upstream: XLA:CPU fuses sibling outputs into one loop only behind the opt-in
 ``--xla_backend_extra_options=xla_cpu_use_multi_output_fusion`` (still crashing on some
@@ -25,23 +25,15 @@ single-threaded, unfused reductions are openxla/xla#16792. The misaligned-load c
 limits the 512-bit option to jaxps' own maps was seen here in XLA's out-of-line vector
 ``atan`` (no upstream report found); hence
 [`AbstractReflectanceMap.wide_vectors_safe`][jaxps.reflectance.AbstractReflectanceMap.wide_vectors_safe].
-On a host without AVX-512 the option gains nothing (measured) and its compile was seen to
-crash (a segfault inside XLA:CPU's compiler, twice, in the full test suite on an AVX2 VM,
-compiling a Phong chunk; not reproduced in isolation), so it is applied only where
-[`host_has_avx512`][] says the CPU has the instructions.
 """
 
 from __future__ import annotations
-
-import functools
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 __all__ = [
     "CPU_COMPILER_OPTIONS",
-    "host_has_avx512",
     "nth_smallest",
     "order_statistic",
     "pow2_exponent",
@@ -60,18 +52,6 @@ __all__ = [
 #: classes (`AbstractReflectanceMap.wide_vectors_safe`); clear this dict to compile every
 #: solve with XLA's defaults.
 CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
-
-
-@functools.lru_cache(maxsize=1)
-def host_has_avx512() -> bool:
-    """Whether this host's CPU has AVX-512 (the ``avx512f`` flag of ``/proc/cpuinfo``), where
-    `CPU_COMPILER_OPTIONS` pays; ``False`` where that cannot be read (not Linux): XLA's
-    defaults are then used, which is always correct."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return any(line.startswith("flags") and " avx512f" in line for line in text.splitlines())
 
 
 def order_statistic(values, valid, rank, iters: int = 20):

@@ -58,3 +58,19 @@ def getkey():
 def rng():
     """A seeded NumPy generator (explicit seed: reproducible test data)."""
     return np.random.default_rng(0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_code():
+    """Drop JAX's compiled executables after each test module.
+
+    Every XLA:CPU executable keeps ~3 memory mappings (more for large, split modules) until
+    its jit cache entry is dropped, and Linux allows a process ``vm.max_map_count`` (65 530
+    here) of them. The whole suite in one process reached that limit: measured, the first
+    half of the test files ended at ~33 000 mappings and the second at ~35 000, and the full
+    run segfaulted inside XLA's compiler (``backend_compile_and_load``) three times at
+    ``test_solver.py``, where mapping memory for the next executable failed. Compilations
+    shared within a module are kept; ``jax.clear_caches()`` unmaps the rest (300 small jitted
+    functions: 1 392 -> 506 mappings)."""
+    yield
+    jax.clear_caches()

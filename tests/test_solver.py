@@ -613,13 +613,9 @@ def test_compact_indices_match_nonzero(n):
         )
 
 
-def test_wide_vectors_only_for_jaxps_maps_in_float32(monkeypatch):
-    """512-bit compilation (XLA:CPU's vector atan crashed there) is limited to AVX-512 hosts,
-    float32 and maps built from jaxps' own classes."""
-    monkeypatch.setattr(_xla, "host_has_avx512", lambda: False)
-    assert _dispatch._compiled_chunk(rf.tagare_eq12(), jnp.float32)[0] is _dispatch._chunk_default
-    monkeypatch.setattr(_xla, "host_has_avx512", lambda: True)
-
+def test_wide_vectors_only_for_jaxps_maps_in_float32():
+    """512-bit compilation (XLA:CPU's vector atan crashed there) is limited to float32 and
+    maps built from jaxps' own classes."""
     def safe(rmap, dtype):
         return _dispatch._compiled_chunk(rmap, dtype)[0] is not _dispatch._chunk_default
 

@@ -148,11 +148,11 @@ def _chunk_with_options(options: tuple):
 
 def _compiled_chunk(rmap, dtype):
     """``(fn, options)``: the compiled chunk function and its compiler options, with
-    `jaxps._xla.CPU_COMPILER_OPTIONS` on an AVX-512 CPU (`jaxps._xla.host_has_avx512`) for
-    float32 maps that declare them safe (`AbstractReflectanceMap.wide_vectors_safe`)."""
+    `jaxps._xla.CPU_COMPILER_OPTIONS` on CPU for float32 maps that declare them safe
+    (`AbstractReflectanceMap.wide_vectors_safe`)."""
     opts = _xla.CPU_COMPILER_OPTIONS
     if opts and dtype == jnp.float32 and jax.default_backend() == "cpu" \
-            and _xla.host_has_avx512() and rmap.wide_vectors_safe():
+            and rmap.wide_vectors_safe():
         return _chunk_with_options(tuple(sorted(opts.items()))), dict(opts)
     return _chunk_default, {}
 
