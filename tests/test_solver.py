@@ -632,6 +632,39 @@ def test_wide_vectors_only_for_jaxps_maps_in_float32():
     assert not safe(UserMap(), jnp.float32)
 
 
+def test_additive_noise_alone_selects_no_second_start(monkeypatch):
+    """The safeguard's high-cost test is relative to each pixel's brightness; with additive
+    noise and I_max from 0.5 to 2 it picked the dimmest pixels of a 96-light dome (1.5 %,
+    none of whose second starts won, ~35 % of the solve), so a high cost must also be a
+    residual above the noise. With 1 % noise, (almost) no pixel gets a second start, and
+    the pixels stay accurate."""
+    counts = []
+    orig = core_module.solve_phases
+
+    def spy(*args, **kwargs):
+        out = orig(*args, **kwargs)
+        jax.debug.callback(lambda n: counts.append(int(n)), jnp.sum(out[2]))
+        return out
+
+    lights = jnp.asarray(jaxps.lights.dome(96, 50.0))
+    normals, imax = random_normals(4000, seed=9)
+    rmap = rf.tagare_eq12()
+    clean = np.asarray(jaxps.render(normals, lights, rmap, imax=imax))
+    sigma = 0.01 * clean.mean()
+    noisy = np.maximum(clean + sigma * np.random.default_rng(1).normal(size=clean.shape), 0.0)
+    monkeypatch.setattr(core_module, "solve_phases", spy)
+    jax.clear_caches()  # trace with the spy
+    try:
+        res = jaxps.solve(noisy.astype(np.float32), lights, rmap)
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    assert counts and max(counts) <= 0.002 * 4000, counts
+    err = np.asarray(angular_error_deg(res.normals, normals))
+    ok = np.asarray(res.ok)
+    assert ok.mean() > 0.99 and np.percentile(err[ok], 99) < 1.0
+
+
 def test_second_starts_in_blocks_and_cascade(rig8):
     """Phong with 8 lights: suspicious pixels get second starts in compacted blocks and the
     stragglers go through the compaction cascade (this path once crashed XLA:CPU); the

@@ -153,14 +153,16 @@ def second_weights(first: Problem, base: Problem) -> Problem:
     return first.with_weights(first.blocks(rows))
 
 
-def contradicted(problem: Problem, first: LMState, where, judge: Judge):
+def contradicted(problem: Problem, first: LMState, where, judge: Judge, sigma=None):
     """``(N,)`` bool: the pixels where ``where`` whose solution in ``first`` has an
-    observation darker than its model by more than `SUSPECT_SIGMAS` σ (`consensus`), in
-    compacted blocks (no work where no pixel is tested: a K = 96 dome has no thin pixel,
-    and the pass over the whole chunk cost ~20 % of its solve)."""
+    observation darker than its model by more than `SUSPECT_SIGMAS` σ (`consensus`; σ the
+    ``(N,)`` ``sigma``, default `noise_scale`), in compacted blocks (no work where no pixel
+    is tested: a K = 96 dome has no thin pixel, and the pass over the whole chunk cost
+    ~20 % of its solve)."""
     from ._cascade import block_size, for_blocks
 
-    sigma = noise_scale(problem, first, judge)
+    if sigma is None:
+        sigma = noise_scale(problem, first, judge)
 
     def fn(out, idx, valid, gi):
         _, contra = consensus(judge.base.take(gi, valid), first.p[gi], first.q[gi],

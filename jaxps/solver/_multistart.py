@@ -20,8 +20,11 @@ usable observation more than unknowns (the other lights shadowed: a wrong normal
 as exactly as the right one; measured: a 73° wrong pixel with 4 of 8 lights lit passed
 every residual test), a cost ten times the image's typical cost both per observation
 and relative to the pixel's brightness (the local minima of sharp lobes misfit
-systematically; noise alone does not put a pixel above both; typical = a subsampled
-median, `jaxps._xla.subsampled_nanmedian`), or, at thin pixels, an observation darker
+systematically; typical = a subsampled median, `jaxps._xla.subsampled_nanmedian`) with a
+residual RMS above `MISFIT_SIGMAS` times the noise (`_consensus.noise_scale`: both cost
+tests are relative to the pixel's brightness, so additive noise alone puts the dimmest
+pixels above them — measured: 240 of 16 384 pixels of a 96-light dome with 1 % noise and
+I_max from 0.5 to 2, none of whose second starts won, at ~35 % of the solve), or, at thin pixels, an observation darker
 than the solution's model by more than `_consensus.SUSPECT_SIGMAS` σ (a dark observation the solution
 lights, or a shadow-like outlier).
 """
@@ -33,7 +36,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._xla import subsampled_nanmedian
-from ._consensus import CONSENSUS_MARGIN, Judge, contradicted, judged, thin_observations
+from ._consensus import (
+    CONSENSUS_MARGIN,
+    Judge,
+    contradicted,
+    judged,
+    noise_scale,
+    thin_observations,
+)
 from ._lm import LMState
 from ._options import SolverOptions
 from ._problem import Problem, normal_from_gradient
@@ -92,6 +102,11 @@ def alternative_starts(p, q):
     return cp, cq
 
 
+#: A pixel's cost is high (suspicious) only with a residual RMS above this many standard
+#: deviations of the noise (module docs).
+MISFIT_SIGMAS = 3.0
+
+
 #: Candidates of a second start beyond the first (which is the LM state's own point).
 N_TRIALS = 10
 
@@ -139,15 +154,20 @@ def second_starts(problem: Problem, active, opts: SolverOptions, judge: Judge):
         floor = 0.5 * nobs * (opts.ambiguity_rtol**2) * scale
         per_obs = first.cost / jnp.maximum(nobs, 1.0)
         rel = first.cost / jnp.maximum(scale, 1e-30)
+        sigma = noise_scale(problem, first, judge)
+        d = 2 if problem.normalized else 3
+        rms = jnp.sqrt(2.0 * first.cost / jnp.maximum(nobs - d, 1.0))
         high = ((per_obs > 10.0 * subsampled_nanmedian(per_obs, active))
-                & (rel > 10.0 * subsampled_nanmedian(rel, active)) & (first.cost > floor))
+                & (rel > 10.0 * subsampled_nanmedian(rel, active)) & (first.cost > floor)
+                & (rms > MISFIT_SIGMAS * sigma))
         # At most one observation more than unknowns: a wrong normal can fit as well as
         # the right one (as with K <= 4 lights), so the pixel is tested like those.
         few = few_observations(nobs, problem.normalized)
         # An observation darker than the solution's model beyond the noise: a dark one it
         # lights, or a shadow-like outlier (module docs).
         thin = active & thin_observations(judge.base.n_obs, problem.normalized)
-        return active & (~first.done | high | few | contradicted(problem, first, thin, judge))
+        return active & (~first.done | high | few
+                         | contradicted(problem, first, thin, judge, sigma))
 
     return select
 
