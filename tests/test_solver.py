@@ -665,6 +665,44 @@ def test_additive_noise_alone_selects_no_second_start(monkeypatch):
     assert ok.mean() > 0.99 and np.percentile(err[ok], 99) < 1.0
 
 
+def test_contradiction_prefilter_is_exact(rig8):
+    """`may_be_contradicted` (an observation used at weight 1 has |e| <= sqrt(2C)) keeps every
+    pixel that `contradicted` finds, and spares the map's evaluation at most of the pixels
+    that see every light: K = 8, 1 % noise, cast-shadow outliers and wrong solutions."""
+    from jaxps.solver import _consensus
+    from jaxps.solver._lm import LMState
+    from jaxps.solver._observations import observations
+
+    rng = np.random.default_rng(3)
+    normals, imax = random_normals(3000, seed=11)
+    rmap = rf.tagare_eq12()
+    images = np.asarray(jaxps.render(normals, rig8, rmap, imax=imax))
+    images = images + 0.01 * rng.normal(size=images.shape)
+    shadow = rng.uniform(size=images.shape) < 0.03  # cast shadows on lit observations
+    images = np.maximum(np.where(shadow, 0.2 * images, images), 0.0).astype(np.float32)
+    clean, sw, _, active, _ = observations(jnp.asarray(images), jnp.ones(3000, bool),
+                                           jnp.float32(1e-3), jnp.float32(jnp.inf), 3)
+    problem = _problem.Problem.build(rmap, jnp.asarray(rig8), clean, sw)
+    # Solutions: the truth, and for a third of the pixels a normal tilted by ~15°.
+    n = np.asarray(normals)
+    tilt = rng.uniform(size=3000) < 1 / 3
+    n = np.where(tilt[:, None], n + 0.27 * rng.normal(size=n.shape), n)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    n[:, 2] = np.maximum(n[:, 2], 0.2)
+    p, q = jnp.asarray(-n[:, 0] / n[:, 2]), jnp.asarray(-n[:, 1] / n[:, 2])
+    s, cost, sums = _evaluate.evaluate(problem, p, q, jnp.asarray(imax, jnp.float32))
+    first = LMState.start(problem, p, q, s, cost, sums)
+    first = eqx.tree_at(lambda st: st.done, first, jnp.ones(3000, bool))
+    judge = _consensus.Judge(problem, active, jnp.zeros(3000, jnp.int32), jnp.float32(0.01))
+    sigma = _consensus.noise_scale(problem, first, judge)
+    found = np.asarray(_consensus.contradicted(problem, first, active, judge, sigma))
+    kept = np.asarray(_consensus.may_be_contradicted(problem, first, judge, sigma))
+    assert found.sum() > 100
+    assert not np.any(found & ~kept)
+    all_lit = np.asarray(jnp.all(problem.rows(problem.sw) > 0, axis=0))
+    assert np.mean(~kept[all_lit & ~found]) > 0.5
+
+
 def test_second_starts_in_blocks_and_cascade(rig8):
     """Phong with 8 lights: suspicious pixels get second starts in compacted blocks and the
     stragglers go through the compaction cascade (this path once crashed XLA:CPU); the

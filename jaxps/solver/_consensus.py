@@ -153,6 +153,20 @@ def second_weights(first: Problem, base: Problem) -> Problem:
     return first.with_weights(first.blocks(rows))
 
 
+def may_be_contradicted(problem: Problem, first: LMState, judge: Judge, sigma):
+    r"""``(N,)`` bool: the pixels whose solution in ``first`` *can* have an observation darker
+    than its model by more than `SUSPECT_SIGMAS` σ (`consensus`): an observation the first
+    run used at weight 1 has $|e_l| \le \sqrt{2C}$, so only a cost $2C \ge (5\sigma)^2$ or
+    an observation the consensus counts that the first run did not use at weight 1 (a dark
+    one, or an outlier of a robust pass) can be. An exact pre-filter of `contradicted`
+    (K = 8 ring, normals to 60°: the ~70 % of the pixels that see every light skip the
+    map's evaluation)."""
+    usable, dark = dark_rows(judge.base)
+    unbounded = (usable | dark) & (problem.rows(problem.sw) < 1.0)
+    return row_reduce(unbounded, jnp.logical_or, False) | (
+        2.0 * first.cost * (1.0 + 1e-3) >= (SUSPECT_SIGMAS * sigma) ** 2)
+
+
 def contradicted(problem: Problem, first: LMState, where, judge: Judge, sigma=None):
     """``(N,)`` bool: the pixels where ``where`` whose solution in ``first`` has an
     observation darker than its model by more than `SUSPECT_SIGMAS` σ (`consensus`; σ the

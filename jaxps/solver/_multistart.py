@@ -41,6 +41,7 @@ from ._consensus import (
     Judge,
     contradicted,
     judged,
+    may_be_contradicted,
     noise_scale,
     thin_observations,
 )
@@ -166,6 +167,7 @@ def second_starts(problem: Problem, active, opts: SolverOptions, judge: Judge):
         # An observation darker than the solution's model beyond the noise: a dark one it
         # lights, or a shadow-like outlier (module docs).
         thin = active & thin_observations(judge.base.n_obs, problem.normalized)
+        thin = thin & may_be_contradicted(problem, first, judge, sigma)
         return active & (~first.done | high | few
                          | contradicted(problem, first, thin, judge, sigma))
 
