@@ -24,9 +24,10 @@ systematically; typical = a subsampled median, `jaxps._xla.subsampled_nanmedian`
 residual RMS above `MISFIT_SIGMAS` times the noise (`_consensus.noise_scale`: both cost
 tests are relative to the pixel's brightness, so additive noise alone puts the dimmest
 pixels above them — measured: 240 of 16 384 pixels of a 96-light dome with 1 % noise and
-I_max from 0.5 to 2, none of whose second starts won, at ~35 % of the solve), or, at thin pixels, an observation darker
-than the solution's model by more than `_consensus.SUSPECT_SIGMAS` σ (a dark observation the solution
-lights, or a shadow-like outlier).
+I_max from 0.5 to 2, none of whose second starts won, at ~35 % of the solve), or, at thin
+pixels, an observation darker than the solution's model by more than
+`_consensus.SUSPECT_SIGMAS` σ (a dark observation the solution lights, or a shadow-like
+outlier; tested only where one can be, `_consensus.may_be_contradicted`).
 """
 
 from __future__ import annotations
