@@ -66,8 +66,8 @@ def _release_compiled_code():
 
     Every XLA:CPU executable keeps ~3 memory mappings (more for large, split modules) until
     its jit cache entry is dropped, and Linux allows a process ``vm.max_map_count`` (65 530
-    here) of them. The whole suite in one process reached that limit: measured, the first
-    half of the test files ended at ~33 000 mappings and the second at ~35 000, and the full
+    here) of them. The whole suite in one process reached that limit: measured, each half of
+    the test files followed by test_solver.py passed ~35 000 and ~38 000 mappings, and the full
     run segfaulted inside XLA's compiler (``backend_compile_and_load``) three times at
     ``test_solver.py``, where mapping memory for the next executable failed. Compilations
     shared within a module are kept; ``jax.clear_caches()`` unmaps the rest (300 small jitted
