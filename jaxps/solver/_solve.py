@@ -117,7 +117,8 @@ def solve(
       "auto"): every pixel gets a second start when K ≤ 4 (where Theorem 6.1's twin
       solutions occur); with more lights only suspicious pixels (not converged, at most
       one observation more than unknowns, a cost ten times the image's typical cost both
-      per observation and relative to the pixel's brightness, or an observation darker
+      per observation and relative to the pixel's brightness with a residual above three
+      noise standard deviations, or an observation darker
       than the solution's model by 5 noise standard deviations), processed in compacted
       blocks (no pixel is left out). ``"all"``: every
       pixel. ``False``: off.
