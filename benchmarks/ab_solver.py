@@ -17,6 +17,12 @@ paired.
     python benchmarks/ab_solver.py --base HEAD --case 8:256 --noise 0 0.01
     python benchmarks/ab_solver.py --base HEAD~3 --case 96:128 --pairs 20
     python benchmarks/ab_solver.py --base HEAD --case 8:256 --kwargs "multistart=False"
+    python benchmarks/ab_solver.py --base HEAD --case 8:256 --cold --pairs 4
+
+With ``--cold`` every timed call starts from empty compilation caches
+(``jax.clear_caches()``, jaxps' cache of the start's tables, no persistent cache), so the
+pairs time the first call, compile included, and the ratio resolves a change of the
+compile time the same way.
 
 Data: the benchmark scene and rigs of ``bench_solver.py`` (eq. 12, I_max varying), with
 Gaussian noise of ``--noise`` times the mean intensity, clipped at 0.
@@ -27,6 +33,7 @@ from __future__ import annotations
 import argparse
 import ast
 import atexit
+import os
 import shutil
 import subprocess
 import sys
@@ -65,10 +72,15 @@ def main() -> None:
     ap.add_argument("--noise", type=float, nargs="+", default=[0.0])
     ap.add_argument("--pairs", type=int, default=10)
     ap.add_argument("--kwargs", default="", help='extra solve arguments, e.g. "robust=True"')
+    ap.add_argument("--cold", action="store_true",
+                    help="clear the compilation caches before every call (time the first call)")
     args = ap.parse_args()
     k, side = (int(v) for v in args.case.split(":"))
     extra = parse_kwargs(args.kwargs)
 
+    if args.cold:  # the persistent cache would turn a cold call into a warm one
+        os.environ["JAXPS_NO_COMPILATION_CACHE"] = "1"
+        jax.config.update("jax_enable_compilation_cache", False)
     tmp = Path(tempfile.mkdtemp(prefix="jaxps_ab_"))
     atexit.register(shutil.rmtree, tmp, True)
     export_base(args.base, tmp)
@@ -84,6 +96,8 @@ def main() -> None:
                                     imax=imax_true))
     print(f"base {args.base} vs working tree; K = {k}, {side}², {args.pairs} pairs, "
           f"jax {jax.__version__}")
+    if args.cold:
+        print("cold: every timed call compiles (its times are first calls)")
     print("| noise | version | first call s | best ms | median ms | median ° | ok |")
     print("|---|---|---|---|---|---|---|")
     for noise in args.noise:
@@ -105,6 +119,10 @@ def main() -> None:
         times = {name: [] for name in calls}
         for r in range(args.pairs):
             for name in (("new", "base") if r % 2 == 0 else ("base", "new")):
+                if args.cold:
+                    jax.clear_caches()
+                    for pkg in (jaxps, jaxps_base):  # jaxps' own: the start's tables
+                        getattr(pkg.solver._start, "_HOST_TABLES", {}).clear()
                 t = time.perf_counter()
                 jax.block_until_ready(calls[name]())
                 times[name].append(time.perf_counter() - t)

@@ -15,6 +15,7 @@ row below gains nothing (measured); the other rows were not all measured again t
 | [`nth_smallest`][] | sorting 65 536 values takes 20 ms (four quantiles of a chunk: 80 ms, more than half an LM pass) | 1–2 ms: bisection on the float's bit pattern (exact) |
 | [`order_statistic`][] | sorts a ``(50, 16 384)`` array along the lights in 96–105 ms (either axis; ``top_k``: 36 ms) | 11 ms: bisection on the value, 20 counting passes |
 | [`row_reduce`][] | a float ``max`` or ``sum`` over the short leading axis of a ``(K, N)`` array goes to a library kernel: 3.2 / 8.3 ms for ``(8, 65 536)`` | 0.14 ms (elementwise over the rows) |
+| [`any_true`][] / [`count_true`][] | a whole-array ``any`` of a bool vector, or an integer ``sum`` of a long one, is emitted as a tree of reduce-window kernels that is slow to compile: one ``any`` over 65 536 entries ~170 ms, an int32 ``sum`` ~55 ms, a float32 ``max`` or ``sum`` ~0-10 ms (over 2 048 entries every kind takes ≤ 10 ms) | the chunk's LLVM IR 3.44 → 3.16 MB (K = 8, 65 536 px) |
 | [`scale_pow2`][] | flushes subnormals to zero and may divide by multiplying with the reciprocal, so ``x / y`` is 0 for ``y`` ≳ 2¹²⁶ in float32 (measured: images × 10³⁸ became all zeros) | exact scaling by powers of two for any finite scale |
 | [`CPU_COMPILER_OPTIONS`][] | prefers 256-bit vectors | 512-bit vectors: 10–20 % per LM iteration |
 
@@ -34,6 +35,8 @@ import jax.numpy as jnp
 
 __all__ = [
     "CPU_COMPILER_OPTIONS",
+    "any_true",
+    "count_true",
     "nth_smallest",
     "order_statistic",
     "pow2_exponent",
@@ -52,6 +55,23 @@ __all__ = [
 #: classes (`AbstractReflectanceMap.wide_vectors_safe`); clear this dict to compile every
 #: solve with XLA's defaults.
 CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
+
+#: Float32 adds 0/1 values exactly up to this many entries.
+_EXACT_F32 = 2**24
+
+
+def count_true(x):
+    """``jnp.sum(x)`` of a bool (or 0/1) array, int32, summed as float32 (exact below 2²⁴
+    entries; an int32 sum from there on): see the module table."""
+    if x.size >= _EXACT_F32:
+        return jnp.sum(x, dtype=jnp.int32)
+    return jnp.sum(jnp.where(x, 1.0, 0.0).astype(jnp.float32)).astype(jnp.int32)
+
+
+def any_true(x):
+    """``jnp.any(x)`` of a bool array, as a float32 max (see the module table)."""
+    return jnp.max(jnp.where(x, 1.0, 0.0).astype(jnp.float32), initial=0.0) > 0.5
 
 
 def order_statistic(values, valid, rank, iters: int = 20):
@@ -83,17 +103,20 @@ def nth_smallest(values, where, rank):
     x = jnp.where(where, x, big)
     rank = jnp.asarray(rank, jnp.int32)
     lo0 = jnp.asarray(-1, itype)
-    hi0 = jnp.max(jnp.where(where, x, 0)).astype(itype)
+    # The largest selected bit pattern, from a float max (non-negative floats order as
+    # their bit patterns; an integer max compiles slowly, see the module table).
+    hi0 = jax.lax.bitcast_convert_type(
+        jnp.max(jnp.where(where, jnp.maximum(values, 0.0), 0.0)), itype)
 
     def body(_, c):
         lo, hi = c
         mid = lo + (hi - lo) // 2
-        enough = jnp.sum(x <= mid, dtype=jnp.int32) >= rank
+        enough = count_true(x <= mid) >= rank
         return jnp.where(enough, lo, mid), jnp.where(enough, mid, hi)
 
     _, hi = jax.lax.fori_loop(0, 8 * jnp.dtype(itype).itemsize, body, (lo0, hi0))
     out = jax.lax.bitcast_convert_type(hi, values.dtype)
-    return jnp.where(jnp.sum(where, dtype=jnp.int32) >= rank, out, jnp.inf)
+    return jnp.where(count_true(where) >= rank, out, jnp.inf)
 
 
 def pow2_exponent(x):
@@ -234,6 +257,15 @@ def compact_indices(sel, size):
 
 def subsampled_nanmedian(values, where, target: int = 256):
     """Median of ``values (N,)`` over the entries where ``where``, estimated on every
-    ``N // target``-th entry (NaN if none is selected)."""
-    stride = max(1, values.shape[0] // target)
-    return jnp.nanmedian(jnp.where(where[::stride], values[::stride], jnp.nan))
+    ``N // target``-th entry (NaN if none is selected). With ``values, where (M, N)``: the
+    ``M`` medians, row by row, from one sort (each median is a handful of kernels that
+    XLA:CPU compiles separately)."""
+    stride = max(1, values.shape[-1] // target)
+    v, w = values[..., ::stride], where[..., ::stride]
+    # One sort with the unselected entries last, and the middle one (or two) picked by the
+    # count: what jnp.nanmedian computes, in half its kernels.
+    srt = jnp.sort(jnp.where(w, v, jnp.inf), axis=-1)
+    n = jnp.sum(w, axis=-1, dtype=jnp.int32)
+    lo = jnp.take_along_axis(srt, jnp.maximum(n - 1, 0)[..., None] // 2, axis=-1)[..., 0]
+    hi = jnp.take_along_axis(srt, jnp.maximum(n, 1)[..., None] // 2, axis=-1)[..., 0]
+    return jnp.where(n > 0, 0.5 * (lo + hi), jnp.nan)

@@ -597,6 +597,44 @@ def test_inverse_lambertian_table_start(rig8):
         jaxps.solve(images, rig8, rmap, init="best")
 
 
+@pytest.mark.parametrize("n", [1, 7, 2048, 65539])
+def test_float_reductions_match_numpy(n):
+    """The reductions written as float32 ones (they compile faster) are exact: counts, any,
+    and the bit-pattern bisection of nth_smallest (float32 and float64 inputs, its upper
+    bound from a float max)."""
+    rng = np.random.default_rng(n)
+    for frac in (0.0, 0.3, 1.0):
+        x = rng.uniform(size=n) < frac
+        assert int(jax.jit(_xla.count_true)(jnp.asarray(x))) == x.sum()
+        assert bool(jax.jit(_xla.any_true)(jnp.asarray(x))) == x.any()
+    for dtype in (np.float32, np.float64):
+        v = rng.exponential(size=n).astype(dtype)
+        w = rng.uniform(size=n) < 0.5
+        w[0] = True
+        rank = max(1, int(w.sum()) // 3)
+        got = float(_xla.nth_smallest(jnp.asarray(v), jnp.asarray(w), rank))
+        want = float(np.sort(v[w])[rank - 1])
+        assert got == (want if dtype == np.float32 or jax.config.jax_enable_x64
+                       else float(np.float32(want))), (dtype, got, want)
+        assert np.isinf(float(_xla.nth_smallest(jnp.asarray(v), jnp.asarray(w), n + 1)))
+
+
+@pytest.mark.parametrize("n", [1, 2, 257, 65536])
+def test_subsampled_median_matches_nanmedian(n):
+    """The subsampled median (one sort, the middle entries by count) is NumPy's nanmedian of
+    the same subsample, row by row, NaN where nothing is selected."""
+    rng = np.random.default_rng(n)
+    v = rng.normal(size=(4, n)).astype(np.float32)
+    w = rng.uniform(size=(4, n)) < np.array([0.0, 0.02, 0.5, 1.0])[:, None]
+    got = np.asarray(jax.jit(_xla.subsampled_nanmedian)(jnp.asarray(v), jnp.asarray(w)))
+    stride = max(1, n // 256)
+    sub = np.where(w[:, ::stride], v[:, ::stride], np.nan)
+    want = np.array([np.nanmedian(r) if np.any(~np.isnan(r)) else np.nan for r in sub])
+    np.testing.assert_array_equal(got, want.astype(np.float32))
+    np.testing.assert_array_equal(
+        float(_xla.subsampled_nanmedian(jnp.asarray(v[2]), jnp.asarray(w[2]))), got[2])
+
+
 @pytest.mark.parametrize("n", [1, 31, 32, 33, 1000, 4096])
 def test_compact_indices_match_nonzero(n):
     """The fast compaction (block prefix counts by small matrix products) gives the indices
@@ -663,6 +701,48 @@ def test_additive_noise_alone_selects_no_second_start(monkeypatch):
     err = np.asarray(angular_error_deg(res.normals, normals))
     ok = np.asarray(res.ok)
     assert ok.mean() > 0.99 and np.percentile(err[ok], 99) < 1.0
+
+
+def test_shadow_test_from_the_safeguard_matches_the_final_check(rig8):
+    """Pixels with at most one observation more than unknowns are POOR_FIT when their
+    solution lights a shadowed observation. In a plain solve the safeguard has compared
+    both solutions of every such pixel, and `compare` returns the test of the one it kept:
+    the same flags as the separate final check (`_core._contradicts_shadows`) at the kept
+    solution. Solutions: the truth and normals tilted by ~25°, K = 8, 1 % noise."""
+    from jaxps.solver import _consensus, _options
+    from jaxps.solver._lm import LMState
+    from jaxps.solver._observations import observations
+
+    rng = np.random.default_rng(5)
+    normals, imax = random_normals(2000, seed=12)
+    rmap = rf.tagare_eq12()
+    images = np.asarray(jaxps.render(normals, rig8, rmap, imax=imax))
+    images = np.maximum(images + 0.01 * rng.normal(size=images.shape), 0.0).astype(np.float32)
+    clean, sw, _, active, _ = observations(jnp.asarray(images), jnp.ones(2000, bool),
+                                           jnp.float32(1e-3), jnp.float32(jnp.inf), 3)
+    problem = _problem.Problem.build(rmap, jnp.asarray(rig8), clean, sw)
+
+    def state(tilt):
+        n = np.asarray(normals) + tilt * rng.normal(size=(2000, 3))
+        n = n / np.linalg.norm(n, axis=1, keepdims=True)
+        n[:, 2] = np.maximum(n[:, 2], 0.2)
+        p, q = jnp.asarray(-n[:, 0] / n[:, 2]), jnp.asarray(-n[:, 1] / n[:, 2])
+        s, cost, sums = _evaluate.evaluate(problem, p, q, jnp.asarray(imax, jnp.float32))
+        st = LMState.start(problem, p, q, s, cost, sums)
+        return eqx.tree_at(lambda x: x.done, st, jnp.ones(2000, bool))
+
+    truth, tilted = state(0.0), state(0.45)
+    judge = _consensus.Judge(problem, active, jnp.zeros(2000, jnp.int32), jnp.float32(0.01))
+    opts = _options.SolverOptions()
+    flagged = core_module._contradicts_shadows(problem, (tilted.p, tilted.q, tilted.s), active)
+    assert np.sum(flagged) > 10  # tilted solutions that light shadowed observations
+    for first, alt in ((truth, tilted), (tilted, truth)):
+        sigma = _consensus.noise_scale(problem, first, judge)
+        kept, _, _, shadowed = _multistart.compare(problem, first, alt, active, opts, judge,
+                                                   sigma, alt.s)
+        ref = core_module._contradicts_shadows(problem, (kept.p, kept.q, kept.s), active)
+        np.testing.assert_array_equal(np.asarray(shadowed), np.asarray(ref))
+    assert np.mean(np.asarray(kept.p) == np.asarray(truth.p)) > 0.5  # the second one won
 
 
 def test_contradiction_prefilter_is_exact(rig8):

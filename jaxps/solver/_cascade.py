@@ -11,7 +11,13 @@ phases:
 2. the safeguard's second starts of the selected pixels
    ([`jaxps.solver._multistart`]), stopping like phase 0 when every pixel is selected, else
    running to convergence;
-3. the second starts still iterating, as phase 1.
+3. the second starts still iterating, as phase 1;
+4. the second solutions of *thin* pixels (`_consensus.THIN_SPARE`; solved on more
+   observations than the first ones) evaluated on the first run's observations, so that
+   [`compare`][jaxps.solver._multistart.compare] weighs both on the same data: a fresh start
+   at the solution and no iteration, the LM loop's own evaluation of a start (a separate
+   evaluation of the map and its sums doubled the kernels XLA compiles for it: ~9 % of
+   the chunk's code, K = 8).
 
 The work is then about proportional to the pixels still iterating, while the blocks stay
 large enough to amortise the fixed cost of an iteration. All phases run through the *same*
@@ -29,7 +35,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._xla import compact_indices
+from .._xla import compact_indices, count_true
 from ._backends import library_pass
 from ._lm import LMState, levenberg_marquardt
 from ._options import SolverOptions
@@ -73,7 +79,7 @@ def for_blocks(sel, size: int, carry, fn):
     gathers."""
     npx = sel.shape[0]
     idx_all = compact_indices(sel, npx + size)
-    n_blocks = (jnp.sum(sel) + size - 1) // size
+    n_blocks = (count_true(sel) + size - 1) // size
 
     def body(bk, c):
         idx = jax.lax.dynamic_slice(idx_all, (bk * size,), (size,))
@@ -113,12 +119,17 @@ def empty_state(like: LMState) -> LMState:
 def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, n_iter,
                  refine_steps, start_trials=None, second=None, whole: bool = False,
                  settle=None, second_problem: Problem | None = None):
-    """Phases 0–3 of the module docs: ``(main, alt, sel2)``.
+    """Phases 0–4 of the module docs: ``(main, alt, sel2, sigma2, s_second)``; ``alt``'s
+    scale, cost and sums are those on ``problem``, ``s_second (N,)`` its scale as solved
+    (on `second_weights`; the consensus judges the second solution with it; where phase 4
+    did not evaluate it, ``alt.s``).
 
     ``start``: the (fresh) starting state of every pixel; ``start_trials``: ``None`` or
     ``(tp, tq)``, ``(M, N)`` other candidate starts (the LM starts from the cheapest);
-    ``second``: ``None`` (no safeguard) or ``second(main) -> sel2``, the pixels that get a
-    second start (from the best of `jaxps.solver._multistart.alternative_trials`);
+    ``second``: ``None`` (no safeguard) or ``second(main) -> (sel2, sigma2)``, the pixels
+    that get a second start (from the best of
+    `jaxps.solver._multistart.alternative_trials`) and a per-pixel value handed back with
+    them (the selection's noise scale; zeros without ``second``);
     ``whole``: whether all active pixels get one (then phase 2 stops early and phase 3
     runs); ``settle``: ``None`` or a bool scalar (may be traced), `levenberg_marquardt`'s:
     a restart from solutions (fresh starts already converged stop at their evaluation, and
@@ -126,7 +137,7 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
     [`second_weights`][jaxps.solver._consensus.second_weights] of the block and of
     ``second_problem`` (the same images with every usable observation; ``None``:
     ``problem``), formed per block."""
-    from ._consensus import second_weights
+    from ._consensus import second_weights, thin_observations
     from ._multistart import N_TRIALS, alternative_trials, few_observations
 
     npx = problem.n_pixels
@@ -172,7 +183,8 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
 
     def block(phase):
         def fn(carry, idx, valid, gi):
-            states, sel2 = carry  # (2, F, N): the packed main and alt states
+            # (2, F, N): the packed main and alt states; (sel2, sigma2); s_second (N,)
+            states, sel2, s_second = carry
             # A block of consecutive pixels (phase 0 of a chunk without inactive pixels) is
             # sliced instead of gathered and scattered (the scatter of a block's 17 state
             # rows took ~0.55 ms, K = 8, 8192 px); both ways give the same block.
@@ -191,13 +203,27 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
                     run, lambda: jax.lax.dynamic_slice(states, (which, zero, lo), (1, f, size))[0],
                     lambda: _gather_columns(states, which, gi))
 
-            src = get_state((phase == 3).astype(jnp.int32))
+            src = get_state(((phase == 3) | (phase == 4)).astype(jnp.int32))
             src, trials, n_trials = trials_of(phase, get, LMState.unpack(src))
+            # Phase 4: a fresh start at the second solution, evaluated and not iterated.
+            evaluating = phase == 4
+            kept = src
+            # (A fresh start is one with an unknown cost; only its point and scale are used.)
+            src = eqx.tree_at(lambda st: (st.cost, st.done), src,
+                              (jnp.where(evaluating, jnp.inf, src.cost), src.done & ~evaluating))
+            # The second solutions' scale as solved, kept (the consensus judges them with
+            # it). Not read from the states between the phases: a read of the carried
+            # states outside the block loop made XLA copy them every phase (K = 8, 65 536
+            # px: +12 % of the solve).
+            s_second = jax.lax.cond(evaluating,
+                                    lambda: s_second.at[idx].set(kept.s, mode="drop"),
+                                    lambda: s_second)
             # Padding lanes (weight 0) start converged: cost 0, at the float floor.
             src = eqx.tree_at(lambda st: st.cost, src, jnp.where(valid, src.cost, 0.0))
             first = phase % 2 == 0
             spent = jnp.max(jnp.where(valid, src.iters, 0))
             steps = jnp.where(first, n_iter, jnp.maximum(budget - spent, 0))
+            steps = jnp.where(evaluating, 0, steps)
             stop = jnp.where(first & ((phase == 0) | whole), early, 0)
             def block_problem(pr):
                 return jax.lax.cond(run, lambda: pr.window(lo, size),
@@ -206,10 +232,13 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
             prob = block_problem(problem)
             if second is not None:
                 prob = jax.lax.cond(
-                    phase >= 2, lambda: second_weights(prob, block_problem(second_problem)),
+                    (phase == 2) | (phase == 3),
+                    lambda: second_weights(prob, block_problem(second_problem)),
                     lambda: prob)
             new = run_pass(prob, src, opts, steps, stop, trials, n_trials, settle)
-            new = eqx.tree_at(lambda st: st.iters, new, new.iters + src.iters).pack()
+            new = eqx.tree_at(lambda st: (st.done, st.iters), new,
+                              (jnp.where(evaluating, kept.done, new.done),
+                               jnp.where(evaluating, kept.iters, new.iters + src.iters))).pack()
             # A continuation starts where the previous pass stopped and LM never increases
             # the cost, so its result is taken (a cost comparison would hinge on rounding).
             take = valid & jnp.isfinite(new[3])
@@ -220,28 +249,33 @@ def solve_phases(problem: Problem, start: LMState, active, opts: SolverOptions, 
             states = jax.lax.cond(
                 run, lambda: jax.lax.dynamic_update_slice(states, new[None], (which, zero, lo)),
                 lambda: _scatter_columns(states, which, idx, new))
-            return states, sel2
+            return states, sel2, s_second
 
         return fn
 
     def phase_body(phase, carry):
-        states, sel2 = carry
+        states, sel2, s_second = carry
         if second is not None:
             sel2 = jax.lax.cond(phase == 2, lambda: second(LMState.unpack(states[0])),
                                 lambda: sel2)
         done_main, done_alt = states[0, 5] > 0.5, states[-1, 5] > 0.5
         sel = jnp.select(
-            [phase == 0, phase == 1, phase == 2],
-            [active, active & ~done_main & refine, sel2],
-            sel2 & ~done_alt & (refine and whole),
+            [phase == 0, phase == 1, phase == 2, phase == 3],
+            [active, active & ~done_main & refine, sel2[0],
+             sel2[0] & ~done_alt & (refine and whole)],
+            sel2[0] & thin2 & jnp.isfinite(states[-1, 3]),
         )
-        return for_blocks(sel, size, (states, sel2), block(phase))
+        return for_blocks(sel, size, (states, sel2, s_second), block(phase))
 
-    n_phases = 4 if second is not None else 2
+    n_phases = 5 if second is not None else 2
+    thin2 = thin_observations(second_problem.n_obs, problem.normalized)
     if second is None:  # no alt state to carry
         states = start.pack()[None]
     else:
         states = jnp.stack([start.pack(), empty_state(start).pack()])
-    states, sel2 = jax.lax.fori_loop(0, n_phases, phase_body, (states, none))
+    zero = jnp.zeros(npx, problem.dtype)
+    states, (sel2, sigma2), s_second = jax.lax.fori_loop(
+        0, n_phases, phase_body, (states, (none, zero), jnp.full(npx, jnp.nan, problem.dtype)))
     alt = LMState.unpack(states[1]) if second is not None else empty_state(start)
-    return LMState.unpack(states[0]), alt, sel2
+    s_second = jnp.where(jnp.isnan(s_second), alt.s, s_second)
+    return LMState.unpack(states[0]), alt, sel2, sigma2, s_second

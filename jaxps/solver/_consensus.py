@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from .._xla import materialize, row_reduce, scale_pow2, subsampled_nanmedian
-from ._evaluate import evaluate, model_rows
+from ._evaluate import model_rows
 from ._lm import LMState
 from ._noise import chi2_quantile_ratio
 from ._problem import Problem
@@ -64,23 +64,31 @@ class Judge(eqx.Module):
     noise_user: float | None = eqx.field(static=True, default=None)
 
 
-def noise_scale(problem: Problem, first: LMState, judge: Judge):
-    r"""The noise standard deviation of every pixel in the problem's units, ``(N,)``: the
-    user's ``noise_std``, else the smaller of the image estimate and the median over the
-    chunk (subsampled) of the first solutions' residual RMS $\sqrt{2C/\nu}$ (divided by
-    the median of $\sqrt{\chi^2_\nu/\nu}$ at the median $\nu$), never below
-    `CONSENSUS_FLOOR`. (A scale for the consensus, not the χ² test's estimate of
-    [`jaxps.solver._noise`], whose exact quantile traced ~200 more equations.)"""
+def residual_rms(problem: Problem, first: LMState):
+    r"""The residual RMS $\sqrt{2C/\nu}$ of the solutions ``first`` and the degrees of freedom
+    $\nu$ (usable observations less unknowns), each ``(N,)``, in the problem's units."""
+    d = 2 if problem.normalized else 3
+    nu = problem.n_obs - d
+    return jnp.sqrt(2.0 * first.cost / jnp.maximum(nu, 1.0)), nu
+
+
+def noise_samples(problem: Problem, first: LMState, judge: Judge):
+    """``(values, where)``, each ``(2, N)``: the rows whose subsampled medians
+    `noise_from_medians` takes (the residual RMS in the images' units, and ν), so that a
+    caller can take them in one sort with medians of its own."""
+    rms, nu = residual_rms(problem, first)
+    tested = judge.active & first.done & (nu >= 1)
+    return (jnp.stack([scale_pow2(rms, judge.expo), nu.astype(rms.dtype)]),
+            jnp.stack([tested, tested]))
+
+
+def noise_from_medians(rms_med, nu_med, first: LMState, judge: Judge):
+    """`noise_scale` from the medians of `noise_samples`' rows (unused with the user's
+    ``noise_std``)."""
     if judge.noise_user is not None:
         sigma = jnp.asarray(judge.noise_user, first.p.dtype)
     else:
-        d = 2 if problem.normalized else 3
-        nu = problem.n_obs - d
-        rms = jnp.sqrt(2.0 * first.cost / jnp.maximum(nu, 1.0))
-        tested = judge.active & first.done & (nu >= 1)
         # The median of sqrt(chi2_nu / nu) is below 1 (0.67 at nu = 1): divided out.
-        rms_med = subsampled_nanmedian(scale_pow2(rms, judge.expo), tested)
-        nu_med = subsampled_nanmedian(nu.astype(rms.dtype), tested)
         fit = rms_med / jnp.sqrt(jnp.maximum(chi2_quantile_ratio(jnp.maximum(nu_med, 1.0),
                                                                  0.0), 0.1))
         sigma = jnp.minimum(jnp.where(jnp.isnan(fit), jnp.inf, fit), judge.noise_image)
@@ -91,25 +99,56 @@ def noise_scale(problem: Problem, first: LMState, judge: Judge):
                                    CONSENSUS_FLOOR))
 
 
-def consensus(base: Problem, p, q, s, sigma):
+def noise_scale(problem: Problem, first: LMState, judge: Judge):
+    r"""The noise standard deviation of every pixel in the problem's units, ``(N,)``: the
+    user's ``noise_std``, else the smaller of the image estimate and the median over the
+    chunk (subsampled) of the first solutions' residual RMS $\sqrt{2C/\nu}$ (divided by
+    the median of $\sqrt{\chi^2_\nu/\nu}$ at the median $\nu$), never below
+    `CONSENSUS_FLOOR`. (A scale for the consensus, not the χ² test's estimate of
+    [`jaxps.solver._noise`], whose exact quantile traced ~200 more equations.) Computed
+    once per solve, by the safeguard's selection (`second_starts`), which takes its
+    medians in the same sort as its own."""
+    rms_med = nu_med = None
+    if judge.noise_user is None:
+        rms_med, nu_med = subsampled_nanmedian(*noise_samples(problem, first, judge))
+    return noise_from_medians(rms_med, nu_med, first, judge)
+
+
+def consensus(base: Problem, p, q, s, sigma, s_shadow=None):
     r"""``(score, contradicted)``, each ``(N,)``, of the solutions ``(p, q, s)`` with noise
     ``sigma (N,)``: the truncated-quadratic score $\sum_l \min((e_l/\tau)^2, 1)$ with
     $\tau$ = `CONSENSUS_SIGMAS` σ and $e_l = s R_l - I_l$ over the usable observations
     (two-sided) and the dark ones (`dark_rows`; one-sided: $\max(e_l, 0)$, where the
     model lights them), and how many of those are darker than the model by more than
-    `SUSPECT_SIGMAS` σ (one reduction over the lights for both)."""
+    `SUSPECT_SIGMAS` σ (one reduction over the lights for both). With ``s_shadow (N,)``
+    also ``shadowed (N,)`` bool: whether the model at that scale puts an unused, dark
+    observation clearly in the light (`shadow_contradiction`), from the same evaluation of
+    the map."""
     usable, dark = dark_rows(base)
-    e = model_rows(base.rmap, base.real_lights, p, q, base.views) * s - base.rows()
+    model = model_rows(base.rmap, base.real_lights, p, q, base.views)
+    e = model * s - base.rows()
     u = jnp.where(usable, jnp.abs(e), jnp.where(dark, jnp.maximum(e, 0.0), 0.0))
     u = u / (CONSENSUS_SIGMAS * sigma[None, :])
     counted = usable | dark
     n = p.shape[0]
-    both = row_reduce(jnp.concatenate(
-        [jnp.minimum(u * u, 1.0),
-         (counted & (e > 0) & (u > SUSPECT_SIGMAS / CONSENSUS_SIGMAS)).astype(e.dtype)],
-        axis=1),
-        jnp.add, 0.0)
-    return both[:n], both[n:]
+    parts = [jnp.minimum(u * u, 1.0),
+             (counted & (e > 0) & (u > SUSPECT_SIGMAS / CONSENSUS_SIGMAS)).astype(e.dtype)]
+    if s_shadow is not None:
+        r = model * s_shadow
+        parts.append(shadow_contradiction(usable, r, base.rows()).astype(e.dtype))
+    both = row_reduce(jnp.concatenate(parts, axis=1), jnp.add, 0.0)
+    if s_shadow is None:
+        return both[:n], both[n:]
+    return both[:n], both[n:2 * n], both[2 * n:] > 0.5
+
+
+def shadow_contradiction(usable, r, images):
+    """``(K, N)`` bool: the unused observations (not ``usable``) that are dark (below a
+    tenth of the model ``r``) where the model predicts at least a quarter of the pixel's
+    brightest used value (1 in the scaled problem): a solution that lights a shadowed
+    observation (`jaxps.solver._core`: pixels with at most one observation more than
+    unknowns, which the residual cannot test)."""
+    return ~usable & (r > 0.25) & (images < 0.1 * r)
 
 
 def dark_rows(problem: Problem):
@@ -188,34 +227,31 @@ def contradicted(problem: Problem, first: LMState, where, judge: Judge, sigma=No
     return counts > 0.5
 
 
-def judged(problem: Problem, first: LMState, alt: LMState, sel, judge: Judge):
-    """For the pixels where ``sel``, in compacted blocks (the work is proportional to their
-    number; the same work over the whole chunk under a ``lax.cond`` cost ~25 % of a K = 8,
-    65 536-pixel solve even when no pixel was selected and the branch was skipped):
-    ``alt`` evaluated on ``problem`` (its scale, cost and sums there) and the
-    consensus scores ``(s1, s2)`` of the two solutions, each ``(N,)`` (``inf`` cost and
-    zero scores elsewhere)."""
+def judged(problem: Problem, first: LMState, alt: LMState, alt_s, sel, judge: Judge, sigma):
+    """The consensus scores ``(s1, s2)``, each ``(N,)``, of the two solutions of the pixels
+    where ``sel`` (zero elsewhere; the second one at the scale ``alt_s (N,)``), with the
+    noise scale ``sigma (N,)`` (`noise_scale`), and whether each, at its own scale, lights a
+    shadowed observation (``(h1, h2)``, `shadow_contradiction`; ``False`` elsewhere), in
+    compacted blocks (the work is proportional to their number; the same work over the whole
+    chunk under a ``lax.cond`` cost ~25 % of a K = 8, 65 536-pixel solve even when no pixel
+    was selected and the branch was skipped)."""
     from ._cascade import block_size, for_blocks
 
-    sigma = noise_scale(problem, first, judge)
     zero = jnp.zeros_like(first.cost)
-    init = (alt.s, jnp.full_like(first.cost, jnp.inf), dict(alt.sums), zero, zero)
 
     def fn(carry, idx, valid, gi):
-        s_a, c_a, sums_a, s1, s2 = carry
-        s, cost, sums = evaluate(problem.take(gi, valid), alt.p[gi], alt.q[gi], alt.s[gi])
         # Both solutions' consensus in one evaluation of the map (2S pixels).
         two = jnp.concatenate([gi, gi])
-        score, _ = consensus(judge.base.take(two, jnp.concatenate([valid, valid])),
-                             jnp.concatenate([first.p[gi], alt.p[gi]]),
-                             jnp.concatenate([first.q[gi], alt.q[gi]]),
-                             jnp.concatenate([first.s[gi], alt.s[gi]]), sigma[two])
+        score, _, shadowed = consensus(
+            judge.base.take(two, jnp.concatenate([valid, valid])),
+            jnp.concatenate([first.p[gi], alt.p[gi]]), jnp.concatenate([first.q[gi], alt.q[gi]]),
+            jnp.concatenate([first.s[gi], alt_s[gi]]), sigma[two],
+            s_shadow=jnp.concatenate([first.s[gi], alt.s[gi]]))
         size = gi.shape[0]
+        parts = (score[:size], score[size:], shadowed[:size], shadowed[size:])
+        # The flags are scattered as floats (the solver's other scatters are of floats too).
+        return tuple(c.at[idx].set(v.astype(c.dtype), mode="drop")
+                     for c, v in zip(carry, parts))
 
-        def put(x, v):
-            return x.at[idx].set(v, mode="drop")
-
-        return (put(s_a, s), put(c_a, cost), {k: put(sums_a[k], sums[k]) for k in sums_a},
-                put(s1, score[:size]), put(s2, score[size:]))
-
-    return for_blocks(sel, block_size(problem.n_pixels), init, fn)
+    s1, s2, h1, h2 = for_blocks(sel, block_size(problem.n_pixels), (zero,) * 4, fn)
+    return s1, s2, h1 > 0.5, h2 > 0.5

@@ -20,9 +20,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._xla import row_reduce, scale_pow2
+from .._xla import any_true, row_reduce, scale_pow2
 from ._cascade import run_pass, solve_phases
-from ._consensus import Judge
+from ._consensus import Judge, shadow_contradiction
 from ._evaluate import model_rows
 from ._implicit import implicit_solution
 from ._lm import LMState
@@ -93,14 +93,19 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         st0 = prev.where(redo, st0)
         trials = None if nan is None else tuple(
             jnp.where(first, t, n) for t, n in zip(start_trials, nan))
-        sec = None if second is None else (lambda main: second(main) & first)
+
+        def sec(main):  # second starts in pass 0 only
+            sel, sigma = second(main)
+            return sel & first, sigma
+
+        sec = None if second is None else sec
         # The second starts are solved on every usable observation (the start's inliers
         # may hold only those of the first solution), and compared by consensus.
-        state, alt, sel2 = solve_phases(prob, st0, active & redo, opts, n_iter,
-                                        refine_steps, trials, sec, whole, settle=~first,
-                                        second_problem=base)
+        state, alt, sel2, sigma, s_second = solve_phases(
+            prob, st0, active & redo, opts, n_iter, refine_steps, trials, sec, whole,
+            settle=~first, second_problem=base)
         if opts.multistart:
-            state, a, r = compare(prob, state, alt, sel2, opts, judge)
+            state, a, r, _ = compare(prob, state, alt, sel2, opts, judge, sigma, s_second)
             amb, rst = jnp.where(first, a, amb), jnp.where(first, r, rst)
         # The last pass keeps its inliers (no reclassification: two order statistics and
         # a pass over the lights, ~10 % of a K = 50 robust solve).
@@ -119,16 +124,19 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
 def _contradicts_shadows(problem: Problem, solution, tested):
     """Per pixel where ``tested``: an unused observation (dark: below a tenth of the model)
     where the model at ``solution = (p, q, s)`` predicts at least a quarter of the pixel's
-    brightest used value (1 in the scaled problem). The map is rendered only when some pixel
-    is tested (one pass over the lights: ~2.6 ms of a 65 536-pixel chunk at K = 8)."""
+    brightest used value (1 in the scaled problem; `_consensus.shadow_contradiction`). The
+    map is rendered only when some pixel is tested (one pass over the lights: ~2.6 ms of a
+    65 536-pixel chunk at K = 8). Used where the safeguard did not test the final solutions
+    already (robust passes, IRLS, ``multistart=False``): in a plain solve `compare` returns
+    the test of the solution it kept (its consensus renders both), and this pass, ~4 % of
+    the chunk's compiled code (K = 8), is not traced."""
     def test():
         p, q, s = solution
-        r = model_rows(problem.rmap, problem.real_lights, p, q) * s
-        unused = problem.rows(problem.sw) == 0
-        dark = unused & (r > 0.25) & (problem.rows() < 0.1 * r)
+        r = model_rows(problem.rmap, problem.real_lights, p, q, problem.views) * s
+        dark = shadow_contradiction(problem.rows(problem.sw) > 0, r, problem.rows())
         return tested & row_reduce(dark, jnp.logical_or, False)
 
-    return jax.lax.cond(jnp.any(tested), test, lambda: jnp.zeros_like(tested))
+    return jax.lax.cond(any_true(tested), test, lambda: jnp.zeros_like(tested))
 
 
 def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: SolverOptions,
@@ -158,6 +166,7 @@ def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: Sol
     min_keep = min_lights + 1
     base_problem = problem
     inl0 = None
+    shadowed = None  # the final solutions' shadow test, where the safeguard made it
     if opts.robust:
         p_r, q_r, inl0 = robust_start(problem, opts.robust_threshold, floor, min_keep)
         problem = inlier_weights(problem, problem.sw, inl0)
@@ -174,12 +183,12 @@ def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: Sol
             base_problem, inl0, start, active, opts, n_iter, refine_steps, start_trials,
             second, whole, floor, min_keep, judge)
     else:
-        state, alt, sel2 = solve_phases(problem, start, active, opts, n_iter, refine_steps,
-                                        start_trials, second, whole)
+        state, alt, sel2, sigma, s_second = solve_phases(
+            problem, start, active, opts, n_iter, refine_steps, start_trials, second, whole)
         ambiguous = restarted = jnp.zeros(npx, bool)
         if opts.multistart:
-            state, ambiguous, restarted = compare(problem, state, alt, sel2, opts,
-                                                  judge)
+            state, ambiguous, restarted, shadowed = compare(problem, state, alt, sel2, opts,
+                                                            judge, sigma, s_second)
         inl = None
     if opts.loss != "l2":
         rs = None if opts.robust_scale is None else scaled(opts.robust_scale)
@@ -208,8 +217,13 @@ def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: Sol
     # (measured: 51° wrong pixels with 3 of 8 lights lit, the other 5 predicted at 30-70 %
     # of the brightest).
     unverified = (n_in - d) <= 1
-    contradicts = _contradicts_shadows(base_problem, jax.lax.stop_gradient((p, q, s)),
-                                       unverified & active)
+    if shadowed is not None and opts.loss == "l2":
+        # The safeguard compared both solutions of these pixels (they get a second start:
+        # `_multistart.few_observations`) and tested the kept one already.
+        contradicts = shadowed & unverified & active
+    else:
+        contradicts = _contradicts_shadows(base_problem, jax.lax.stop_gradient((p, q, s)),
+                                           unverified & active)
     poor, _ = poor_fit(jax.lax.stop_gradient(state.cost), n_in - d, problem.n_obs,
                        problem.brightness, expo, converged, noise_img, opts.noise_std, dtype)
     status = jnp.where(state.done, int(Status.CONVERGED), int(Status.MAX_STEPS))

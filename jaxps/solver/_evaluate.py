@@ -43,7 +43,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._xla import materialize, paired_sums
+from .._xla import any_true, materialize, paired_sums
 from ._problem import Problem, normal_and_tangents, normal_from_gradient
 
 
@@ -83,7 +83,7 @@ def reference_scale(problem: Problem, p, q, s_ref, fresh):
                                  problem.views)[0]
         return jnp.where(fresh, _projection(r * problem.sw[0], problem.wi[0], s_ref), s_ref)
 
-    return jax.lax.cond(jnp.any(fresh), first_block, lambda: s_ref)
+    return jax.lax.cond(any_true(fresh), first_block, lambda: s_ref)
 
 
 def gauss_newton_sums(problem: Problem, p, q, s):

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .._xla import materialize
+from .._xla import any_true, materialize
 from ._evaluate import SUM_KEYS, evaluate, reduced_normal_equations, scale_slope
 from ._problem import Problem
 
@@ -261,7 +261,7 @@ def levenberg_marquardt(
 
     # A fresh start's evaluation and the forced trials are extra iterations, not counted
     # against n_iter (and never cut short by stop_at).
-    n_extra = jnp.any(starting).astype(jnp.int32) * (n_trials + 1)
+    n_extra = any_true(starting).astype(jnp.int32) * (n_trials + 1)
     n_iter = n_iter + n_extra
     if stop_at is None:
         out = jax.lax.fori_loop(0, n_iter, body, state)

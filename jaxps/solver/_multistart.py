@@ -32,7 +32,6 @@ outlier; tested only where one can be, `_consensus.may_be_contradicted`).
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -43,7 +42,9 @@ from ._consensus import (
     contradicted,
     judged,
     may_be_contradicted,
-    noise_scale,
+    noise_from_medians,
+    noise_samples,
+    residual_rms,
     thin_observations,
 )
 from ._lm import LMState
@@ -144,23 +145,34 @@ def whole_chunk(problem: Problem, opts: SolverOptions) -> bool:
     return opts.multistart == "all" or problem.n_lights <= 4
 
 
+def _cost_scale(problem: Problem, opts: SolverOptions):
+    """``(nobs, scale, floor)``, each ``(N,)``: the usable observations, the pixel's mean
+    squared usable value and the cost floor of ``ambiguity_rtol`` (costs below it are
+    ties)."""
+    nobs = problem.n_obs
+    scale = problem.brightness / jnp.maximum(nobs, 1.0)
+    return nobs, scale, 0.5 * nobs * (opts.ambiguity_rtol**2) * scale
+
+
 def second_starts(problem: Problem, active, opts: SolverOptions, judge: Judge):
-    """``select(main) -> sel`` for [`solve_phases`][jaxps.solver._cascade.solve_phases]: the
-    pixels of the first solutions ``main`` that get a second start (module docs)."""
+    """``select(main) -> (sel, sigma)`` for
+    [`solve_phases`][jaxps.solver._cascade.solve_phases]: the pixels of the first solutions
+    ``main`` that get a second start (module docs), and the noise scale ``sigma (N,)``
+    (`_consensus.noise_scale`) that `compare` judges them with."""
 
     def select(first: LMState):
-        if whole_chunk(problem, opts):
-            return active
-        nobs, sq = problem.n_obs, problem.brightness
-        scale = sq / jnp.maximum(nobs, 1.0)
-        floor = 0.5 * nobs * (opts.ambiguity_rtol**2) * scale
+        nobs, scale, floor = _cost_scale(problem, opts)
         per_obs = first.cost / jnp.maximum(nobs, 1.0)
         rel = first.cost / jnp.maximum(scale, 1e-30)
-        sigma = noise_scale(problem, first, judge)
-        d = 2 if problem.normalized else 3
-        rms = jnp.sqrt(2.0 * first.cost / jnp.maximum(nobs - d, 1.0))
-        high = ((per_obs > 10.0 * subsampled_nanmedian(per_obs, active))
-                & (rel > 10.0 * subsampled_nanmedian(rel, active)) & (first.cost > floor)
+        # The four medians (noise scale, typical costs) in one sort.
+        vals, where = noise_samples(problem, first, judge)
+        meds = subsampled_nanmedian(jnp.concatenate([vals, jnp.stack([per_obs, rel])]),
+                                    jnp.concatenate([where, jnp.stack([active, active])]))
+        sigma = noise_from_medians(meds[0], meds[1], first, judge)
+        if whole_chunk(problem, opts):
+            return active, sigma
+        rms, _ = residual_rms(problem, first)
+        high = ((per_obs > 10.0 * meds[2]) & (rel > 10.0 * meds[3]) & (first.cost > floor)
                 & (rms > MISFIT_SIGMAS * sigma))
         # At most one observation more than unknowns: a wrong normal can fit as well as
         # the right one (as with K <= 4 lights), so the pixel is tested like those.
@@ -170,23 +182,23 @@ def second_starts(problem: Problem, active, opts: SolverOptions, judge: Judge):
         thin = active & thin_observations(judge.base.n_obs, problem.normalized)
         thin = thin & may_be_contradicted(problem, first, judge, sigma)
         return active & (~first.done | high | few
-                         | contradicted(problem, first, thin, judge, sigma))
+                         | contradicted(problem, first, thin, judge, sigma)), sigma
 
     return select
 
 
 def compare(problem: Problem, first: LMState, alt: LMState, sel, opts: SolverOptions,
-            judge: Judge):
+            judge: Judge, sigma, s_second):
     """Keep the better of the two solutions of every selected pixel: ``(state, ambiguous,
-    restarted)`` (module docs). ``problem`` is that of the first solutions (the second
-    ones, solved on `second_weights` of it, are evaluated on it here, so that their costs and
-    sums are comparable and belong to the solution kept)."""
-    s_a, c_a, sums_a, s1, s2 = judged(problem, first, alt, sel, judge)
-    c_a = jnp.where(jnp.isfinite(alt.cost), c_a, jnp.inf)
-    alt = eqx.tree_at(lambda st: (st.s, st.cost, st.sums), alt, (s_a, c_a, sums_a))
-    nobs, sq = problem.n_obs, problem.brightness
-    scale = sq / jnp.maximum(nobs, 1.0)
-    floor = 0.5 * nobs * (opts.ambiguity_rtol**2) * scale
+    restarted, shadowed)`` (module docs; ``shadowed``: the kept solution lights a shadowed
+    observation, `_consensus.shadow_contradiction`, at the selected pixels). ``problem`` is that of the first solutions; the second ones
+    (solved on `second_weights` of it) come evaluated on it (phase 4 of
+    [`solve_phases`][jaxps.solver._cascade.solve_phases]), so that their costs and sums are
+    comparable and belong to the solution kept; ``sigma (N,)`` the noise scale of the
+    selection (`second_starts`), ``s_second (N,)`` the second solutions' scale as solved
+    (the consensus scores them with it)."""
+    s1, s2, h1, h2 = judged(problem, first, alt, s_second, sel, judge, sigma)
+    nobs, scale, floor = _cost_scale(problem, opts)
     eps_rel = 1e-10 if problem.dtype == jnp.float64 else 1e-5
     # Costs closer than float resolution are ties: keep the first solution then.
     tie = 0.5 * nobs * eps_rel**2 * scale
@@ -205,4 +217,4 @@ def compare(problem: Problem, first: LMState, alt: LMState, sel, opts: SolverOpt
     cos_apart = _dot3(normal_from_gradient(alt.p, alt.q), normal_from_gradient(first.p, first.q))
     apart = cos_apart < np.cos(np.deg2rad(opts.ambiguity_angle_deg))
     ambiguous = sel & both_fit & apart & first.done & alt.done
-    return first.where(better, alt), ambiguous, better & apart
+    return first.where(better, alt), ambiguous, better & apart, sel & jnp.where(better, h2, h1)

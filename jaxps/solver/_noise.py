@@ -37,7 +37,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._xla import nth_smallest, scale_pow2
+from .._xla import count_true, nth_smallest, scale_pow2
 
 #: The χ² test's level α and margin κ (module docs).
 ALPHA_Z = 4.753  # the standard normal quantile of 1 - 1e-6
@@ -108,7 +108,7 @@ def _lower_quantile(values, where, q):
     """The ``q``-quantile (the ``floor(q (n - 1)) + 1``-th smallest of the ``n`` selected) of
     the non-negative ``values (N,)`` where ``where`` (`jaxps._xla.nth_smallest`: no sort;
     inf when none is selected)."""
-    n = jnp.sum(where, dtype=jnp.int32)
+    n = count_true(where)
     rank = jnp.floor(q * jnp.maximum(n - 1, 0)).astype(jnp.int32) + 1
     return nth_smallest(values, where, rank)
 

@@ -50,7 +50,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._xla import materialize, order_statistic, row_reduce
+from .._xla import any_true, materialize, order_statistic, row_reduce
 from ..reflectance import Lambertian
 from ._evaluate import model_rows
 from ._problem import Problem
@@ -83,7 +83,7 @@ def classify(e, usable, threshold, floor, min_keep):
     # statistic (~5 ms of a K = 50, 16 384-pixel chunk) only when some pixel needs it.
     rank = jnp.minimum(n, min_keep)
     short = row_reduce(inl.astype(jnp.int32), jnp.add, 0) < rank
-    keep = jax.lax.cond(jnp.any(short), lambda: order_statistic(a, usable, rank),
+    keep = jax.lax.cond(any_true(short), lambda: order_statistic(a, usable, rank),
                         lambda: jnp.zeros_like(cut))
     return inl | (usable & (a <= keep))
 
