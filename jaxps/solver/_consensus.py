@@ -72,11 +72,11 @@ def residual_rms(problem: Problem, first: LMState):
     return jnp.sqrt(2.0 * first.cost / jnp.maximum(nu, 1.0)), nu
 
 
-def noise_samples(problem: Problem, first: LMState, judge: Judge):
+def noise_samples(rms, nu, first: LMState, judge: Judge):
     """``(values, where)``, each ``(2, N)``: the rows whose subsampled medians
-    `noise_from_medians` takes (the residual RMS in the images' units, and ν), so that a
-    caller can take them in one sort with medians of its own."""
-    rms, nu = residual_rms(problem, first)
+    `noise_from_medians` takes (the residual RMS in the images' units, and ν; ``rms, nu``
+    from `residual_rms`), so that a caller can take them in one sort with medians of its
+    own."""
     tested = judge.active & first.done & (nu >= 1)
     return (jnp.stack([scale_pow2(rms, judge.expo), nu.astype(rms.dtype)]),
             jnp.stack([tested, tested]))
@@ -105,12 +105,14 @@ def noise_scale(problem: Problem, first: LMState, judge: Judge):
     chunk (subsampled) of the first solutions' residual RMS $\sqrt{2C/\nu}$ (divided by
     the median of $\sqrt{\chi^2_\nu/\nu}$ at the median $\nu$), never below
     `CONSENSUS_FLOOR`. (A scale for the consensus, not the χ² test's estimate of
-    [`jaxps.solver._noise`], whose exact quantile traced ~200 more equations.) Computed
-    once per solve, by the safeguard's selection (`second_starts`), which takes its
-    medians in the same sort as its own."""
+    [`jaxps.solver._noise`], whose exact quantile traced ~200 more equations.) The solver
+    computes it once per solve, inside the safeguard's selection
+    ([`second_starts`][jaxps.solver._multistart.second_starts], from `noise_samples` and
+    `noise_from_medians`, its own medians in the same sort); this composes the two."""
     rms_med = nu_med = None
     if judge.noise_user is None:
-        rms_med, nu_med = subsampled_nanmedian(*noise_samples(problem, first, judge))
+        rms_med, nu_med = subsampled_nanmedian(
+            *noise_samples(*residual_rms(problem, first), first, judge))
     return noise_from_medians(rms_med, nu_med, first, judge)
 
 
@@ -206,16 +208,13 @@ def may_be_contradicted(problem: Problem, first: LMState, judge: Judge, sigma):
         2.0 * first.cost * (1.0 + 1e-3) >= (SUSPECT_SIGMAS * sigma) ** 2)
 
 
-def contradicted(problem: Problem, first: LMState, where, judge: Judge, sigma=None):
+def contradicted(problem: Problem, first: LMState, where, judge: Judge, sigma):
     """``(N,)`` bool: the pixels where ``where`` whose solution in ``first`` has an
     observation darker than its model by more than `SUSPECT_SIGMAS` σ (`consensus`; σ the
-    ``(N,)`` ``sigma``, default `noise_scale`), in compacted blocks (no work where no pixel
+    ``(N,)`` ``sigma``, `noise_scale`), in compacted blocks (no work where no pixel
     is tested: a K = 96 dome has no thin pixel, and the pass over the whole chunk cost
     ~20 % of its solve)."""
     from ._cascade import block_size, for_blocks
-
-    if sigma is None:
-        sigma = noise_scale(problem, first, judge)
 
     def fn(out, idx, valid, gi):
         _, contra = consensus(judge.base.take(gi, valid), first.p[gi], first.q[gi],
@@ -227,11 +226,13 @@ def contradicted(problem: Problem, first: LMState, where, judge: Judge, sigma=No
     return counts > 0.5
 
 
-def judged(problem: Problem, first: LMState, alt: LMState, alt_s, sel, judge: Judge, sigma):
+def judged(problem: Problem, first: LMState, alt: LMState, alt_s, sel, judge: Judge, sigma,
+           shadows: bool = True):
     """The consensus scores ``(s1, s2)``, each ``(N,)``, of the two solutions of the pixels
     where ``sel`` (zero elsewhere; the second one at the scale ``alt_s (N,)``), with the
-    noise scale ``sigma (N,)`` (`noise_scale`), and whether each, at its own scale, lights a
-    shadowed observation (``(h1, h2)``, `shadow_contradiction`; ``False`` elsewhere), in
+    noise scale ``sigma (N,)`` (`noise_scale`), and with ``shadows`` whether each, at its
+    own scale, lights a shadowed observation (``(h1, h2)``, `shadow_contradiction`;
+    ``False`` elsewhere; ``None`` without ``shadows``), in
     compacted blocks (the work is proportional to their number; the same work over the whole
     chunk under a ``lax.cond`` cost ~25 % of a K = 8, 65 536-pixel solve even when no pixel
     was selected and the branch was skipped)."""
@@ -242,16 +243,20 @@ def judged(problem: Problem, first: LMState, alt: LMState, alt_s, sel, judge: Ju
     def fn(carry, idx, valid, gi):
         # Both solutions' consensus in one evaluation of the map (2S pixels).
         two = jnp.concatenate([gi, gi])
-        score, _, shadowed = consensus(
+        out = consensus(
             judge.base.take(two, jnp.concatenate([valid, valid])),
             jnp.concatenate([first.p[gi], alt.p[gi]]), jnp.concatenate([first.q[gi], alt.q[gi]]),
             jnp.concatenate([first.s[gi], alt_s[gi]]), sigma[two],
-            s_shadow=jnp.concatenate([first.s[gi], alt.s[gi]]))
+            s_shadow=jnp.concatenate([first.s[gi], alt.s[gi]]) if shadows else None)
         size = gi.shape[0]
-        parts = (score[:size], score[size:], shadowed[:size], shadowed[size:])
+        parts = (out[0][:size], out[0][size:])
+        if shadows:
+            parts += (out[2][:size], out[2][size:])
         # The flags are scattered as floats (the solver's other scatters are of floats too).
         return tuple(c.at[idx].set(v.astype(c.dtype), mode="drop")
                      for c, v in zip(carry, parts))
 
-    s1, s2, h1, h2 = for_blocks(sel, block_size(problem.n_pixels), (zero,) * 4, fn)
-    return s1, s2, h1 > 0.5, h2 > 0.5
+    out = for_blocks(sel, block_size(problem.n_pixels), (zero,) * (4 if shadows else 2), fn)
+    if not shadows:
+        return out[0], out[1], None, None
+    return out[0], out[1], out[2] > 0.5, out[3] > 0.5

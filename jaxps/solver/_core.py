@@ -105,7 +105,9 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
             prob, st0, active & redo, opts, n_iter, refine_steps, trials, sec, whole,
             settle=~first, second_problem=base)
         if opts.multistart:
-            state, a, r, _ = compare(prob, state, alt, sel2, opts, judge, sigma, s_second)
+            # (The shadow test of the final solutions is made after the last pass.)
+            state, a, r, _ = compare(prob, state, alt, sel2, opts, judge, sigma, s_second,
+                                     shadows=False)
             amb, rst = jnp.where(first, a, amb), jnp.where(first, r, rst)
         # The last pass keeps its inliers (no reclassification: two order statistics and
         # a pass over the lights, ~10 % of a K = 50 robust solve).

@@ -165,13 +165,13 @@ def second_starts(problem: Problem, active, opts: SolverOptions, judge: Judge):
         per_obs = first.cost / jnp.maximum(nobs, 1.0)
         rel = first.cost / jnp.maximum(scale, 1e-30)
         # The four medians (noise scale, typical costs) in one sort.
-        vals, where = noise_samples(problem, first, judge)
+        rms, nu = residual_rms(problem, first)
+        vals, where = noise_samples(rms, nu, first, judge)
         meds = subsampled_nanmedian(jnp.concatenate([vals, jnp.stack([per_obs, rel])]),
                                     jnp.concatenate([where, jnp.stack([active, active])]))
         sigma = noise_from_medians(meds[0], meds[1], first, judge)
         if whole_chunk(problem, opts):
             return active, sigma
-        rms, _ = residual_rms(problem, first)
         high = ((per_obs > 10.0 * meds[2]) & (rel > 10.0 * meds[3]) & (first.cost > floor)
                 & (rms > MISFIT_SIGMAS * sigma))
         # At most one observation more than unknowns: a wrong normal can fit as well as
@@ -188,16 +188,17 @@ def second_starts(problem: Problem, active, opts: SolverOptions, judge: Judge):
 
 
 def compare(problem: Problem, first: LMState, alt: LMState, sel, opts: SolverOptions,
-            judge: Judge, sigma, s_second):
+            judge: Judge, sigma, s_second, shadows: bool = True):
     """Keep the better of the two solutions of every selected pixel: ``(state, ambiguous,
     restarted, shadowed)`` (module docs; ``shadowed``: the kept solution lights a shadowed
-    observation, `_consensus.shadow_contradiction`, at the selected pixels). ``problem`` is that of the first solutions; the second ones
+    observation, `_consensus.shadow_contradiction`, at the selected pixels; ``None``
+    without ``shadows``). ``problem`` is that of the first solutions; the second ones
     (solved on `second_weights` of it) come evaluated on it (phase 4 of
     [`solve_phases`][jaxps.solver._cascade.solve_phases]), so that their costs and sums are
     comparable and belong to the solution kept; ``sigma (N,)`` the noise scale of the
     selection (`second_starts`), ``s_second (N,)`` the second solutions' scale as solved
     (the consensus scores them with it)."""
-    s1, s2, h1, h2 = judged(problem, first, alt, s_second, sel, judge, sigma)
+    s1, s2, h1, h2 = judged(problem, first, alt, s_second, sel, judge, sigma, shadows)
     nobs, scale, floor = _cost_scale(problem, opts)
     eps_rel = 1e-10 if problem.dtype == jnp.float64 else 1e-5
     # Costs closer than float resolution are ties: keep the first solution then.
@@ -217,4 +218,5 @@ def compare(problem: Problem, first: LMState, alt: LMState, sel, opts: SolverOpt
     cos_apart = _dot3(normal_from_gradient(alt.p, alt.q), normal_from_gradient(first.p, first.q))
     apart = cos_apart < np.cos(np.deg2rad(opts.ambiguity_angle_deg))
     ambiguous = sel & both_fit & apart & first.done & alt.done
-    return first.where(better, alt), ambiguous, better & apart, sel & jnp.where(better, h2, h1)
+    shadowed = sel & jnp.where(better, h2, h1) if shadows else None
+    return first.where(better, alt), ambiguous, better & apart, shadowed
