@@ -9,6 +9,7 @@ Conventions: SPEC §1 — x right (columns), y up (against rows), z to the camer
 from . import geometry as geometry
 from . import lights as lights
 from . import reflectance as reflectance
+from ._heap import release_freed_memory as release_freed_memory
 from ._render import cast_shadows as cast_shadows
 from ._render import render as render
 from .camera import Camera as Camera

@@ -450,6 +450,7 @@ def _cmd_solve(args, job: bool = False) -> int:
 
     from . import Status
     from . import solve as ps_solve
+    from ._heap import release_freed_memory
     from .integrate import integrate
     from .io import DataError, channel_albedo, to_grey, write_results
 
@@ -528,6 +529,8 @@ def _cmd_solve(args, job: bool = False) -> int:
     elif rmap is None:  # saturated observations as shadowed (the fit drops those)
         rmap, fit = _auto_map(grey if not n_sat else np.where(sat_grey, 0.0, grey), lights,
                               mask, args.imax, sys.stdout, robust=robust, views=views_img)
+    if channel_maps is not None or fit is not None:
+        release_freed_memory()  # the fits' compilations (jaxps._heap)
     eq = f"normalized eq. (17), I_max = {args.imax:g}" if args.imax else "unnormalized eq. (16)"
     print(f"map: {args.map} ({type(rmap).__name__}); {eq}"
           f"{'; robust (outlier-aware)' if robust else ''}"
@@ -556,6 +559,9 @@ def _cmd_solve(args, job: bool = False) -> int:
     except ValueError as e:  # lights/images the solver cannot use (coplanar, K < 3, ...)
         raise DataError(args.data, f"cannot solve: {e}", "check the lights and the images") \
             from None
+    # What the compilations freed goes back to the system before the outputs are made
+    # (jaxps._heap: the peak of a cold 96-light colour folder ~1.6 -> ~1.4 GB).
+    release_freed_memory()
     if job and not _is_main():
         return EXIT_OK  # process 0 integrates and writes the whole result
     status = np.asarray(res.status)
