@@ -13,6 +13,11 @@ benchmarks):
 3. model selection by BIC ([`compare_models`][jaxps.fit.compare_models]): the family with
    the lowest $M\ln(\mathrm{RSS}/M) + k\ln M$ over its used observations wins.
 
+The three forescatter families are fitted as one map type whose lobe's profile is chosen by
+a traced field ([`jaxps.fit._family`]), so their inner solves, start tables and outer
+Jacobians compile once instead of three times (cold, K = 96: see that module); the results
+carry each family's own map and parameter names.
+
 The fit runs on the subsample only, so its cost does not grow with the image. Measured
 (`benchmarks/bench_robust.py` scenes, 128², warm process): 500 pixels fit the three families
 in 6-9 s at K = 50 and 96 with the same final normals as 1000 pixels (12-16 s): mean
@@ -28,6 +33,7 @@ import time
 import numpy as np
 from jaxtyping import ArrayLike
 
+from ._family import as_family_fit, shared_family_map
 from ._select import ModelComparison, compare_models
 
 __all__ = ["auto_map", "AutoMap", "AUTO_FAMILIES", "AUTO_FTOL", "sample_pixels"]
@@ -95,7 +101,9 @@ def auto_map(
     subsample; ``views`` the per-pixel unit view vectors ``(H, W, 3)`` of a perspective
     camera (`jaxps.Camera.view_vectors`; default orthographic); ``fit_kwargs`` passed to
     [`joint`][jaxps.fit.joint] (e.g. ``max_steps``, ``n_starts``, ``ftol``: default
-    `AUTO_FTOL`).
+    `AUTO_FTOL`). The three forescatter families are fitted as one map type (one
+    compilation, module docs), except when ``fit_kwargs`` has ``fixed``, ``transforms`` or
+    ``starts``, which name the families' own parameters.
 
     **Returns** an [`AutoMap`][jaxps.fit.AutoMap]. **Raises** ``ValueError`` when no pixel
     of the mask has finite observations, or for an unknown family name.
@@ -111,6 +119,12 @@ def auto_map(
         inside = inside & np.all(np.isfinite(flat), axis=0) & np.any(flat > 0, axis=0)
     sel = sample_pixels(inside, n_pixels, seed)
     maps = {name: by_name(name) for name in families}
+    # The forescatter families as one map type: one compilation for all (jaxps.fit._family);
+    # not when the caller names parameters or passes start maps (of the families' classes).
+    named = {"fixed", "transforms", "starts"} & set(fit_kwargs)
+    shared = {} if named else {name: shared_family_map(m) for name, m in maps.items()}
+    shared = {name: m for name, m in shared.items() if m is not None}
+    maps.update(shared)
     kwargs = dict(n_starts=1, robust=robust, ftol=AUTO_FTOL)
     kwargs.update(fit_kwargs)
     if imax is not None:
@@ -122,6 +136,9 @@ def auto_map(
                              f"({flat.shape[1]}), got shape {np.shape(views)}")
         kwargs["views"] = v[sel]
     comparison = compare_models(flat[:, sel], lights, maps, **kwargs)
+    comparison = dataclasses.replace(comparison, fits={
+        name: as_family_fit(res, shared[name]) if name in shared else res
+        for name, res in comparison.fits.items()})
     best = comparison.rows[0]["name"]
     return AutoMap(rmap=comparison.fits[best].rmap, name=best, comparison=comparison,
                    pixels=sel, seconds=time.perf_counter() - t0)

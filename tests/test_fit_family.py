@@ -1,0 +1,134 @@
+"""`jaxps.fit._family`: the three forescatter families of ``auto_map`` as one map type."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxps
+import jaxps.solver._core as core_module
+from jaxps import reflectance as rf
+from jaxps.fit._family import (
+    ForescatterFamilyLobe,
+    as_family_map,
+    shared_family_map,
+)
+from jaxps.fit._params import Packer
+
+FAMILY_MAPS = {
+    "torrance-sparrow": lambda: rf.three_lobed(rf.TorranceSparrowLobe(0.8, 3.1), 0.4, 0.02),
+    "trowbridge-reitz": lambda: rf.three_lobed(rf.TrowbridgeReitzLobe(0.7, 0.45), 0.5, 0.0),
+    "phong": lambda: rf.three_lobed(rf.PhongLobe(0.9, 12.0), 0.3, 0.01),
+}
+
+
+def _normals_and_tangent(dtype):
+    rng = np.random.default_rng(3)
+    g = rng.normal(0.0, 0.6, (2, 500))
+    n = np.stack([-g[0], -g[1], np.ones(500)]) / np.sqrt(1.0 + (g**2).sum(0))
+    t = np.stack([np.ones(500), np.zeros(500), g[0]])  # any field: the map is linear in it
+    return jnp.asarray(n, dtype), jnp.asarray(t, dtype)
+
+
+@pytest.mark.parametrize("name", sorted(FAMILY_MAPS))
+def test_shared_map_equals_its_family(name, dtype):
+    rmap = FAMILY_MAPS[name]()
+    shared = shared_family_map(rmap)
+    assert isinstance(shared.lobes[0], ForescatterFamilyLobe)
+    lights = jnp.asarray(jaxps.lights.dome(24, max_zenith_deg=60), dtype)
+    n, t = _normals_and_tangent(dtype)
+    v0, (d0,) = rmap.shading(lights, n, (t,))
+    v1, (d1,) = shared.shading(lights, n, (t,))
+    assert v1.dtype == dtype
+    np.testing.assert_allclose(np.asarray(v1), np.asarray(v0), rtol=0, atol=0)
+    np.testing.assert_allclose(np.asarray(d1), np.asarray(d0), rtol=0, atol=0)
+    # and the gradient with respect to the shape parameter (the fit's Jacobian)
+    field = "exponent" if name == "phong" else "roughness"
+
+    g0 = jax.grad(lambda c: jnp.sum(rf.three_lobed(
+        type(rmap.lobes[0])(**{"albedo": rmap.lobes[0].albedo, field: c}),
+        rmap.lobes[1].albedo, rmap.b).shading(lights, n, ())[0]))(jnp.asarray(
+            getattr(rmap.lobes[0], field), dtype))
+    g1 = jax.grad(lambda c: jnp.sum(rf.MLobedMap(
+        (ForescatterFamilyLobe(shared.lobes[0].albedo, c, shared.lobes[0].family),
+         shared.lobes[1]), shared.b).shading(lights, n, ())[0]))(jnp.asarray(
+            shared.lobes[0].shape, dtype))
+    np.testing.assert_allclose(float(g1), float(g0), rtol=1e-6 if dtype == jnp.float64 else 1e-5)
+    # and back: the family's own class with the same values
+    back = as_family_map(shared)
+    assert type(back.lobes[0]) is type(rmap.lobes[0])
+    assert float(getattr(back.lobes[0], field)) == float(getattr(rmap.lobes[0], field))
+    assert float(back.lobes[0].albedo) == float(rmap.lobes[0].albedo)
+
+
+def test_other_maps_are_not_shared():
+    assert shared_family_map(rf.Lambertian()) is None
+    assert shared_family_map(rf.MLobedMap((rf.NormalLobe(1.0),), 0.0)) is None
+    assert as_family_map(rf.tagare_eq12()) == rf.tagare_eq12()
+
+
+def test_family_lobe_refuses_bad_values():
+    with pytest.raises(ValueError, match="family must be 0, 1 or 2"):
+        ForescatterFamilyLobe(1.0, 2.0, 3)
+    with pytest.raises(ValueError, match="shape must be < 1"):
+        ForescatterFamilyLobe(1.0, 2.0, 1)  # Trowbridge-Reitz: 0 < c < 1
+    with pytest.raises(ValueError, match="shape must be > 0"):
+        ForescatterFamilyLobe(1.0, 0.0, 0)
+
+
+def test_each_family_keeps_its_transform():
+    kinds = {}
+    for name, make in FAMILY_MAPS.items():
+        p = Packer(shared_family_map(make()))
+        kinds[name] = p.kinds[p.names.index("lobe_terms[0].shape")]
+        assert "lobe_terms[0].family" not in p.names  # an integer: never fitted
+    assert kinds == {"torrance-sparrow": "log", "trowbridge-reitz": "sigmoid", "phong": "log"}
+
+
+def test_auto_map_compiles_one_solver_for_the_three_families():
+    """The three families' robust inner solves trace the solver core once (before: three
+    times), and the results carry each family's own map and parameter names."""
+    if jax.config.jax_compilation_cache_dir:
+        pytest.skip("a persistent cache may load the solver without tracing it")
+    lights = np.asarray(jaxps.lights.dome(12, max_zenith_deg=45))
+    s = jaxps.surfaces.sphere(20)
+    truth = rf.three_lobed(rf.TorranceSparrowLobe(1.0, 3.0), 0.5, 0.0)
+    images = np.asarray(jaxps.render(s.normals, lights, truth, imax=1.0, mask=s.mask))
+    jax.clear_caches()
+    before = core_module.TRACE_COUNT
+    am = jaxps.fit.auto_map(images, lights, mask=s.mask, n_pixels=120)
+    assert core_module.TRACE_COUNT - before == 1
+    assert am.name == "torrance-sparrow"
+    assert float(am.rmap.lobes[0].roughness) == pytest.approx(3.0, rel=0.02)
+    for name, cls, field in (("torrance-sparrow", rf.TorranceSparrowLobe, "roughness"),
+                             ("trowbridge-reitz", rf.TrowbridgeReitzLobe, "roughness"),
+                             ("phong", rf.PhongLobe, "exponent")):
+        fit = am.comparison.fits[name]
+        assert type(fit.rmap.lobes[0]) is cls
+        assert f"rmap.lobe_terms[0].{field}" in fit.report.params
+        assert not any("shape" in k for k in fit.report.params)
+        assert f"lobe_terms[0].{field}" in str(fit.report)
+
+
+@pytest.mark.parametrize("kwargs, shared", [({}, True), ({"fixed": ["b"]}, False),
+                                            ({"transforms": {"b": "log"}}, False)])
+def test_auto_map_shares_only_without_named_parameters(monkeypatch, kwargs, shared):
+    """``fixed`` / ``transforms`` / ``starts`` name the families' own fields, so with them the
+    families are fitted as their own classes."""
+    import jaxps.fit._auto as auto_module
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def capture(images, lights, maps, **kw):
+        seen.update(maps)
+        raise Stop
+
+    monkeypatch.setattr(auto_module, "compare_models", capture)
+    lights = np.asarray(jaxps.lights.dome(6, max_zenith_deg=40))
+    with pytest.raises(Stop):
+        jaxps.fit.auto_map(np.ones((6, 4, 4), np.float32), lights, **kwargs)
+    assert sorted(seen) == sorted(jaxps.fit.AUTO_FAMILIES)
+    assert all(isinstance(m.lobes[0], ForescatterFamilyLobe) == shared for m in seen.values())
