@@ -107,6 +107,7 @@ def test_auto_map_compiles_one_solver_for_the_three_families():
         assert type(fit.rmap.lobes[0]) is cls
         assert f"rmap.lobe_terms[0].{field}" in fit.report.params
         assert not any("shape" in k for k in fit.report.params)
+        assert not any("shape" in k for st in fit.report.extra["starts"] for k in st["params"])
         assert f"lobe_terms[0].{field}" in str(fit.report)
 
 

@@ -142,10 +142,14 @@ def as_family_fit(res, shared_map):
         return name.replace("lobe_terms[0].shape", f"lobe_terms[0].{field}")
 
     rep = res.report
+    extra = dict(rep.extra)
+    if "starts" in extra:  # the outer fits' final values, by parameter name
+        extra["starts"] = [dict(st, params={rename(k): v for k, v in st["params"].items()})
+                           for st in extra["starts"]]
     report = dataclasses.replace(
         rep,
         params={rename(k): v for k, v in rep.params.items()},
         flat_direction={rename(k): v for k, v in rep.flat_direction.items()},
-        message=rename(rep.message),
+        message=rename(rep.message), gauge=rename(rep.gauge), extra=extra,
     )
     return dataclasses.replace(res, rmap=as_family_map(res.rmap), report=report)
