@@ -334,6 +334,14 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
     return res.rmap, res.fit
 
 
+def _map_text(rmap) -> str:
+    """The map with its parameter values, for ``summary.json`` (equinox's ``repr`` prints
+    only the arrays' shapes: ``roughness=f32[]``)."""
+    import equinox as eqx
+
+    return eqx.tree_pformat(rmap, short_arrays=False)
+
+
 def _colour_note(colour: bool, per_channel: bool) -> str:
     if not colour:
         return ""
@@ -392,7 +400,7 @@ def _solve_settings(args, layout, rmap, robust, camera, perspective, lights, *, 
         "data": str(args.data),
         "layout": layout,
         "map": args.map,
-        "map_repr": repr(rmap),
+        "map_repr": _map_text(rmap),
         "equation": "normalized (17)" if args.imax else "unnormalized (16)",
         "imax": args.imax,
         "gamma": args.gamma,
@@ -597,7 +605,7 @@ def _cmd_solve(args, job: bool = False) -> int:
         outliers = np.asarray(res.outlier_fraction())
     settings = _solve_settings(
         args, layout, rmap, robust, camera, perspective, lights, inliers=inliers, fit=fit,
-        per_channel_maps=[repr(m) for m in channel_maps] if per_channel else None)
+        per_channel_maps=[_map_text(m) for m in channel_maps] if per_channel else None)
     status_names = {int(s): s.name for s in Status}
     summary = write_results(
         args.out, normals, mask=mask, imax=imax, albedo=albedo, depth=depth, status=status,

@@ -165,6 +165,8 @@ def test_solve_roundtrip(solved, scene):
     assert set(counts) <= {"CONVERGED", "MAX_STEPS"}
     assert counts["CONVERGED"] >= 0.99 * mask.sum()
     assert summary["settings"]["map"] == "tagare-eq12"
+    # the map with its values (eq. 12: c = 2.578), not only the arrays' shapes
+    assert "roughness=Array(2.578" in summary["settings"]["map_repr"]
     for f in ("depth.npy", "mesh.ply", "status.npy", "error_deg.npy", "normals.png"):
         assert (out / f).exists(), f
     depth = np.load(out / "depth.npy")
