@@ -537,7 +537,7 @@ def _cmd_solve(args, job: bool = False) -> int:
     elif rmap is None:  # saturated observations as shadowed (the fit drops those)
         rmap, fit = _auto_map(grey if not n_sat else np.where(sat_grey, 0.0, grey), lights,
                               mask, args.imax, sys.stdout, robust=robust, views=views_img)
-    if channel_maps is not None or fit is not None:
+    if args.map == "auto":
         release_freed_memory()  # the fits' compilations (jaxps._heap)
     eq = f"normalized eq. (17), I_max = {args.imax:g}" if args.imax else "unnormalized eq. (16)"
     print(f"map: {args.map} ({type(rmap).__name__}); {eq}"

@@ -137,7 +137,7 @@ def auto_map(
         kwargs["views"] = v[sel]
     comparison = compare_models(flat[:, sel], lights, maps, **kwargs)
     comparison = dataclasses.replace(comparison, fits={
-        name: as_family_fit(res, shared[name]) if name in shared else res
+        name: as_family_fit(res) if name in shared else res
         for name, res in comparison.fits.items()})
     best = comparison.rows[0]["name"]
     return AutoMap(rmap=comparison.fits[best].rmap, name=best, comparison=comparison,

@@ -119,7 +119,8 @@ def shared_family_map(rmap):
 
 
 def _family_lobe(lobe: ForescatterFamilyLobe):
-    cls, field = FAMILIES[int(np.asarray(lobe.family))]
+    """The family's own lobe with ``lobe``'s values, and the name of its shape field."""
+    cls, field = FAMILIES[lobe._concrete_family()]
     return cls(**{"albedo": lobe.albedo, field: lobe.shape, "direction": lobe.direction}), field
 
 
@@ -132,11 +133,11 @@ def as_family_map(rmap):
     return MLobedMap((lobe,) + tuple(rmap.lobes[1:]), rmap.b)
 
 
-def as_family_fit(res, shared_map):
+def as_family_fit(res):
     """A [`FitResult`][jaxps.fit.FitResult] of a shared-family map (`shared_family_map`) as
     one of the family's own map: its ``rmap`` converted, and the parameter names of the
     report (``…shape`` → ``…roughness`` or ``…exponent``)."""
-    _, field = _family_lobe(shared_map.lobes[0])
+    _, field = _family_lobe(res.rmap.lobes[0])
 
     def rename(name: str) -> str:
         return name.replace("lobe_terms[0].shape", f"lobe_terms[0].{field}")

@@ -101,17 +101,14 @@ def _parent(tree, path):
 
 def default_transform(parent, field: str, value) -> str:
     """The transform of a leaf from its owning object and field name (module table); an
-    object with a ``fit_transform(field)`` method decides for its own fields (e.g.
+    object with a ``fit_transform(field)`` method decides for its own fields (a bounded
+    parameter: `jaxps.reflectance.TrowbridgeReitzLobe`'s roughness, and
     `jaxps.fit._family.ForescatterFamilyLobe`, whose shape's range depends on its family)."""
-    from ..reflectance import TrowbridgeReitzLobe
-
     own = getattr(parent, "fit_transform", None)
     if callable(own):
         kind = own(field)
         if kind is not None:
             return kind
-    if field == "roughness" and isinstance(parent, TrowbridgeReitzLobe):
-        return "sigmoid"
     if field in ("albedo", "b"):
         return "softplus"
     if field in ("roughness", "exponent", "scale", "imax", "gains"):

@@ -210,6 +210,11 @@ class TrowbridgeReitzLobe(AbstractLobe):
         _check_param(self.albedo, "albedo", "TrowbridgeReitzLobe", low=0.0, low_open=False)
         _check_param(self.roughness, "roughness", "TrowbridgeReitzLobe", low=0.0, high=1.0)
 
+    def fit_transform(self, field: str) -> str | None:
+        """The fit's transform of ``field`` (`jaxps.fit._params.default_transform`):
+        ``sigmoid`` onto (0, 1) for the roughness; ``None``: the default rule."""
+        return "sigmoid" if field == "roughness" else None
+
     def profile(self, x):
         # The formula is even in x; for x < 0 (facets facing away from n_s) it is held at its
         # value at x = 0, c^4, so that Φ stays continuous and non-decreasing on [-1, 1].
