@@ -8,6 +8,7 @@ float32, eq. 12; the normalized equation; the robust path).
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -367,10 +368,9 @@ def test_robust_reclassified_pixels_report_their_inliers_fit(scene):
     assert n_ok == s.mask.sum() and worst < 0.01
 
 
-def test_robust_rejects_shadows_and_highlights():
-    """Lambertian sphere, 20 lights, with cast-shadow-like dark and highlight-like bright
-    outliers on 15 % of the observations: the robust path recovers the normals and marks
-    the corrupted observations as outliers."""
+def _corrupted_lambertian_sphere():
+    """Lambertian sphere, 20 lights, cast-shadow-like dark and highlight-like bright outliers
+    on 15 % of the lit observations: ``(surface, lights, map, images, corrupted (K, H, W))``."""
     s = jaxps.surfaces.sphere(32)
     lights = np.asarray(jaxps.lights.from_angles(np.tile([20.0, 35.0, 50.0, 30.0], 5),
                                                  np.linspace(0, 360, 20, endpoint=False)))
@@ -381,6 +381,14 @@ def test_robust_rejects_shadows_and_highlights():
     hit = lit & (rng.random(clean.shape) < 0.15)
     dark = hit & (rng.random(clean.shape) < 0.5)
     images = np.where(dark, 0.1 * clean, np.where(hit, clean + 0.5, clean)).astype(np.float32)
+    return s, lights, rmap, images, hit
+
+
+def test_robust_rejects_shadows_and_highlights():
+    """Lambertian sphere, 20 lights, with cast-shadow-like dark and highlight-like bright
+    outliers on 15 % of the observations: the robust path recovers the normals and marks
+    the corrupted observations as outliers."""
+    s, lights, rmap, images, hit = _corrupted_lambertian_sphere()
     plain = jaxps.solve(images, lights, rmap, mask=s.mask)
     robust = jaxps.solve(images, lights, rmap, mask=s.mask, robust=True)
     e_plain = np.asarray(jaxps.geometry.angular_error_deg(plain.normals, s.normals))[s.mask]
@@ -392,6 +400,32 @@ def test_robust_rejects_shadows_and_highlights():
     assert caught > 0.95
     worst, _ = _worst_ok_error(robust, s.normals)
     assert worst < 1.0
+
+
+def test_robust_inliers_are_the_rule_at_the_returned_solution():
+    """The reclassification repeats until the inliers stop changing (at most
+    ``robust_passes`` times): the MAD rule applied to the residuals at the returned normal
+    and I_max gives back the returned inliers, at every pixel noise-free and at ≥ 98 % of
+    them with 1 % noise (one pass, the default before: 2 and 39 of the 716 pixels
+    differed)."""
+    from jaxps.solver._robust import RELATIVE_FLOOR, classify
+
+    s, lights, rmap, images, _ = _corrupted_lambertian_sphere()
+    rng = np.random.default_rng(5)
+    noisy = np.maximum(images + 0.01 * rng.standard_normal(images.shape) * s.mask, 0.0)
+    m = s.mask
+    for data, need in ((images, 1.0), (noisy.astype(np.float32), 0.98)):
+        res = jaxps.solve(data, lights, rmap, mask=m, robust=True)
+        obs = data[:, m]
+        usable = obs > 1e-3 * data.max()  # the default shadow threshold; nothing saturates
+        np.testing.assert_array_equal(usable.sum(axis=0), np.asarray(res.n_used)[m])
+        model = np.asarray(jaxps.render(res.normals, lights, rmap, mask=m))[:, m]
+        peak = np.where(usable, obs, 0.0).max(axis=0)  # the problem's units: peak 1
+        e = (np.asarray(res.imax)[m] * model - obs) / peak
+        rule = np.asarray(classify(jnp.asarray(e), jnp.asarray(usable), 3.0,
+                                   jnp.full(e.shape[1], RELATIVE_FLOOR, e.dtype), 4))
+        same = np.all(rule == np.asarray(res.inliers)[:, m], axis=0)
+        assert same.mean() >= need, (same.mean(), int((~same).sum()))
 
 
 def test_sharp_lobes_under_a_dome_no_ok_pixel_off_by_more_than_0_1_degree():

@@ -69,15 +69,16 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
                    start_trials, second, whole, floor, min_keep, judge):
     """Steps 2 and 3 of [`jaxps.solver._robust`] in one loop whose body (the passes, the
     safeguard) is traced once: pass 0 from the robust start on its inliers ``inl0`` with the
-    start's trials and the second starts, then ``robust_passes`` passes, each on the inliers
-    reclassified at the previous solution (no trials, no second start). Returns
+    start's trials and the second starts, then up to ``robust_passes`` passes, each on the
+    inliers reclassified at the previous solution (no trials, no second start), until a
+    reclassification changes no pixel's inliers. Returns
     ``(problem, state, ambiguous, restarted, inliers (K, N))``."""
     npx = base.n_pixels
     nan = None if start_trials is None else tuple(
         jnp.full_like(t, jnp.nan) for t in start_trials)
 
-    def body(j, carry):
-        packed, inl, changed, amb, rst = carry
+    def body(carry):
+        j, packed, inl, changed, amb, rst = carry
         first = j == 0
         prob = inlier_weights(base, base.sw, inl)
         prev = LMState.unpack(packed)
@@ -115,11 +116,18 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
             j == opts.robust_passes, lambda: inl,
             lambda: reclassify(base, base.sw, state, opts.robust_threshold, floor, min_keep))
         changed = row_reduce(new_inl != inl, jnp.logical_or, False)
-        return state.pack(), new_inl, changed, amb, rst
+        return j + 1, state.pack(), new_inl, changed, amb, rst
+
+    def more(carry):
+        # Another pass while one is left and the last reclassification changed some
+        # pixel's inliers (after one that changed none, a pass would solve again only the
+        # pixels that have not converged, on the same observations).
+        j, changed = carry[0], carry[3]
+        return (j <= opts.robust_passes) & ((j == 0) | any_true(changed))
 
     none = jnp.zeros(npx, bool)
-    packed, inl, _, amb, rst = jax.lax.fori_loop(
-        0, opts.robust_passes + 1, body, (start.pack(), inl0, ~none, none, none))
+    _, packed, inl, _, amb, rst = jax.lax.while_loop(
+        more, body, (jnp.zeros((), jnp.int32), start.pack(), inl0, ~none, none, none))
     return inlier_weights(base, base.sw, inl), LMState.unpack(packed), amb, rst, inl
 
 

@@ -20,19 +20,29 @@ observation the map explains (a highlight of the map's lobe) stays an inlier:
 2. **Solve** on the start's inliers (the usual LM passes and safeguard).
 3. **Reclassify** with the map: the residuals $e_l = I_{\max} R(i_l, n) - I_l$ of *all*
    usable observations at the solution, the same MAD rule, then solve again from the
-   solution; ``robust_passes`` times. A pixel whose inliers did not change keeps its
+   solution; until a reclassification changes no pixel's inliers, at most
+   ``robust_passes`` (default 2) times (the last pass keeps its inliers, so the
+   result's inliers are the rule's at the solution wherever the loop ended stable).
+   A pixel whose inliers did not change keeps its
    solution; one whose inliers changed restarts from it, and converges at that first
    evaluation under the new weights when the LM loop's look-ahead test holds there (the
    next Gauss–Newton step is negligible; ``settle`` of
    `jaxps.solver._lm.levenberg_marquardt`). (Eq. 12, clean, K = 50: the start
    drops the lobe's observations of ~80 % of the pixels and this step takes them back;
-   re-solving those pixels in full cost ~30 % of the robust solve.)
+   re-solving those pixels in full cost ~30 % of the robust solve.) A single pass leaves
+   the pixels whose inliers the first reclassification moved classified at a solution
+   they no longer have: on ``benchmarks/bench_robust.py``'s stress scene (Lambertian map,
+   K = 50, 128²) the rule reproduced the returned inliers at 96.7 % of the pixels after
+   one pass and 98.6 % after two, and the mean error went 0.149° → 0.140° (trimmed
+   Lambertian LS: 0.142°); more passes gained ≤ 0.001°.
 
-Cost (K = 50, 16 384 pixels, eq. 12, noise-free; ``benchmarks/bench_solver.py --robust``):
-~2.5–3× the plain solve — the start (nine least-squares rounds, each one fold over the
-light blocks, and the classification's order statistics: ~25 ms), the solve on the
-start's inliers (the lobe's observations missing, it takes ~60 % more iterations than the
-plain solve from the table start) and the reclassification (~15 ms).
+Cost (K = 50, 16 384 pixels, eq. 12; ``benchmarks/bench_solver.py --robust``): ~3.3–4.2×
+the plain solve — the start (nine least-squares rounds, each one fold over the light
+blocks, and the classification's order statistics: ~25 ms), the solve on the start's
+inliers (the lobe's observations missing, it takes ~60 % more iterations than the plain
+solve from the table start) and each reclassification (~15 ms). The second pass cost +20 %
+noise-free (132 → 159 ms: the reclassification after the first pass still moves a few
+pixels' inliers) and +4 % with 1 % noise (124 → 129 ms).
 
 The threshold is $c$ = ``robust_threshold`` (default 3) robust standard deviations, two-sided
 (dark-where-lit and bright-where-dim alike), and $\hat\sigma_p$ is never below the floor
