@@ -13,11 +13,11 @@ row below gains nothing (measured); the other rows were not all measured again t
 | [`prefix_count`][] / [`compact_indices`][] | ``cumsum`` runs at ~5 ns/element, so ``jnp.nonzero`` (two cumsums) cost 0.87 ms per compaction | 0.16 ms (block prefix sums by 32×32 triangular products) |
 | [`subsampled_nanmedian`][] | sorting 1024 values takes ~0.15 ms | a median over ≤ ~256 pixels |
 | [`nth_smallest`][] | sorting 65 536 values takes 20 ms (four quantiles of a chunk: 80 ms, more than half an LM pass) | 1–2 ms: bisection on the float's bit pattern (exact) |
-| [`order_statistic`][] | sorts a ``(50, 16 384)`` array along the lights in 96–105 ms (either axis; ``top_k``: 36 ms) | 11 ms: bisection on the value, 20 counting passes |
+| [`order_statistic`][] | sorts a ``(50, 16 384)`` array along the lights in 96–105 ms (either axis; ``top_k``: 36 ms); an axis-0 integer count is a reduce-window kernel (~90 µs per pass, 14× that at LLVM ``-O1``) | 11 ms: bisection on the value, 20 counting passes, each count as row adds in blocks of 8 rows |
 | [`row_reduce`][] | a float ``max`` or ``sum`` over the short leading axis of a ``(K, N)`` array goes to a library kernel: 3.2 / 8.3 ms for ``(8, 65 536)`` | 0.14 ms (elementwise over the rows) |
 | [`any_true`][] / [`count_true`][] | a whole-array ``any`` of a bool vector, or an integer ``sum`` of a long one, is emitted as a tree of reduce-window kernels that is slow to compile: one ``any`` over 65 536 entries ~170 ms, an int32 ``sum`` ~55 ms, a float32 ``max`` or ``sum`` ~0-10 ms (over 2 048 entries every kind takes ≤ 10 ms) | the chunk's LLVM IR 3.44 → 3.16 MB (K = 8, 65 536 px) |
 | [`scale_pow2`][] | flushes subnormals to zero and may divide by multiplying with the reciprocal, so ``x / y`` is 0 for ``y`` ≳ 2¹²⁶ in float32 (measured: images × 10³⁸ became all zeros) | exact scaling by powers of two for any finite scale |
-| [`CPU_COMPILER_OPTIONS`][] | prefers 256-bit vectors | 512-bit vectors: 10–20 % per LM iteration |
+| [`CPU_COMPILER_OPTIONS`][] | prefers 256-bit vectors; optimises the kernels' LLVM IR at the default level | 512-bit vectors: 10–20 % per LM iteration (AVX-512 host); LLVM ``-O1`` (``xla_backend_optimization_level=1``, the kernels are vectorised by XLA's own emitters): the chunk's XLA compile −10 % (K = 8, 65 536 px: 4.55 → 3.95 s, median of 8 alternating processes), and the solve as fast or faster (paired in one process, AVX2 host: K = 8 0.99–1.00×, K = 96 0.91×, robust K = 50 0.82–0.96× by map) |
 
 Upstream: XLA:CPU fuses sibling outputs into one loop only behind the opt-in
 ``--xla_backend_extra_options=xla_cpu_use_multi_output_fusion`` (still crashing on some
@@ -51,10 +51,13 @@ __all__ = [
 ]
 
 #: XLA options for the solver's compiled calls on CPU: 512-bit vectors (plain XLA prefers
-#: 256-bit). Used only for float32 solves of maps whose every part is one of jaxps' own
-#: classes (`AbstractReflectanceMap.wide_vectors_safe`); clear this dict to compile every
-#: solve with XLA's defaults.
-CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+#: 256-bit) and LLVM's ``-O1`` instead of its default level (a shorter compile, and no
+#: slower: module table; the one kernel it slowed, an axis-0 integer sum that only LLVM's
+#: loop vectoriser made fast, is written as row adds in `order_statistic`). Used only for
+#: float32 solves of maps whose every part is one of jaxps' own classes
+#: (`AbstractReflectanceMap.wide_vectors_safe`); clear this dict to compile every solve
+#: with XLA's defaults.
+CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512, "xla_backend_optimization_level": 1}
 
 
 #: Float32 adds 0/1 values exactly up to this many entries.
@@ -79,14 +82,34 @@ def order_statistic(values, valid, rank, iters: int = 20):
     ``max · 2^-iters`` of the ``rank``-th smallest (1-based, ``rank (N,)`` int) of the entries
     where ``valid (K, N)``, by bisection on the value: at least ``rank`` valid entries are
     ``<=`` the result (all of them when there are fewer). No sort (see the module table)."""
+    k, n = values.shape
     x = jnp.where(valid, values, jnp.inf)
-    hi0 = jnp.max(jnp.where(valid, values, 0.0), axis=0)
+    hi0 = row_reduce(jnp.where(valid, values, 0.0), jnp.maximum, 0.0)
     lo0 = jnp.zeros_like(hi0)
+    rank = rank.astype(values.dtype)  # counts below 2^24 are exact floats
+    nb = -(-k // 8)
+    rows_per_block = 8 if nb > 1 else k
+    xb = jnp.pad(x, ((0, nb * rows_per_block - k), (0, 0)),
+                 constant_values=jnp.inf).reshape(nb, rows_per_block, n)
+
+    def count_le(mid):
+        """How many entries of each column are ``<= mid (N,)``: the comparisons and adds of
+        a block of 8 rows in one loop over the pixels, a loop over the blocks (an axis-0
+        integer sum is emitted as a reduce-window kernel: ~90 us per pass at K = 50,
+        16 384 px, and 14x that when LLVM does not vectorise it, at -O1)."""
+        def block(j, acc):
+            rows = xb[j]
+            return _unrolled([acc] + [jnp.where(rows[r] <= mid, 1.0, 0.0).astype(x.dtype)
+                                      for r in range(rows_per_block)], jnp.add)
+
+        if nb == 1:
+            return block(0, jnp.zeros_like(mid))
+        return jax.lax.fori_loop(0, nb, block, jnp.zeros_like(mid))
 
     def body(_, c):
         lo, hi = c
         mid = 0.5 * (lo + hi)
-        enough = jnp.sum(x <= mid[None, :], axis=0) >= rank
+        enough = count_le(mid) >= rank
         return jnp.where(enough, lo, mid), jnp.where(enough, mid, hi)
 
     return jax.lax.fori_loop(0, iters, body, (lo0, hi0))[1]

@@ -651,6 +651,31 @@ def test_compact_indices_match_nonzero(n):
         )
 
 
+@pytest.mark.parametrize("k", [3, 8, 9, 50])
+def test_order_statistic_bounds_the_rank_th_smallest(k):
+    """The bisection order statistic (per column of a (K, N) array, counts in blocks of 8
+    rows): at least ``rank`` valid entries are <= the result, and it is within
+    ``max * 2^-iters`` above the exact rank-th smallest (all valid entries where fewer)."""
+    rng = np.random.default_rng(k)
+    n = 300
+    v = rng.exponential(size=(k, n)).astype(np.float32)
+    w = rng.uniform(size=(k, n)) < 0.7
+    w[:, :5] = False  # columns with no valid entry
+    w[0, 5] = True
+    w[1:, 5] = False  # one valid entry
+    nv = w.sum(axis=0)
+    rank = rng.integers(1, k + 2, size=n)
+    got = np.asarray(jax.jit(_xla.order_statistic)(jnp.asarray(v), jnp.asarray(w),
+                                                   jnp.asarray(rank, jnp.int32)))
+    x = np.where(w, v, np.inf)
+    top = np.where(w, v, 0.0).max(axis=0)
+    want = np.sort(x, axis=0)[np.clip(np.minimum(rank, nv) - 1, 0, k - 1), np.arange(n)]
+    want = np.where(nv > 0, want, 0.0)
+    count = np.sum(w & (v <= got[None, :]), axis=0)
+    assert np.all(count >= np.minimum(rank, nv))
+    assert np.all(got >= want) and np.all(got - want <= top * 2.0**-20 * 1.0001 + 1e-30)
+
+
 def test_wide_vectors_only_for_jaxps_maps_in_float32():
     """512-bit compilation (XLA:CPU's vector atan crashed there) is limited to float32 and
     maps built from jaxps' own classes."""
