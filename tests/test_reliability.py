@@ -406,8 +406,8 @@ def test_robust_inliers_are_the_rule_at_the_returned_solution():
     """The reclassification repeats until the inliers stop changing (at most
     ``robust_passes`` times): the MAD rule applied to the residuals at the returned normal
     and I_max gives back the returned inliers, at every pixel noise-free and at ≥ 98 % of
-    them with 1 % noise (one pass, the default before: 2 and 39 of the 716 pixels
-    differed)."""
+    them with 1 % noise (one pass, the default before: 2 and 32 of the 716 pixels
+    differed; two passes: 0 and 7)."""
     from jaxps.solver._robust import RELATIVE_FLOOR, classify
 
     s, lights, rmap, images, _ = _corrupted_lambertian_sphere()
