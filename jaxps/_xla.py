@@ -82,29 +82,18 @@ def order_statistic(values, valid, rank, iters: int = 20):
     ``max · 2^-iters`` of the ``rank``-th smallest (1-based, ``rank (N,)`` int) of the entries
     where ``valid (K, N)``, by bisection on the value: at least ``rank`` valid entries are
     ``<=`` the result (all of them when there are fewer). No sort (see the module table)."""
-    k, n = values.shape
     x = jnp.where(valid, values, jnp.inf)
     hi0 = row_reduce(jnp.where(valid, values, 0.0), jnp.maximum, 0.0)
     lo0 = jnp.zeros_like(hi0)
     rank = rank.astype(values.dtype)  # counts below 2^24 are exact floats
-    nb = -(-k // 8)
-    rows_per_block = 8 if nb > 1 else k
-    xb = jnp.pad(x, ((0, nb * rows_per_block - k), (0, 0)),
-                 constant_values=jnp.inf).reshape(nb, rows_per_block, n)
 
     def count_le(mid):
-        """How many entries of each column are ``<= mid (N,)``: the comparisons and adds of
-        a block of 8 rows in one loop over the pixels, a loop over the blocks (an axis-0
-        integer sum is emitted as a reduce-window kernel: ~90 us per pass at K = 50,
-        16 384 px, and 14x that when LLVM does not vectorise it, at -O1)."""
-        def block(j, acc):
-            rows = xb[j]
-            return _unrolled([acc] + [jnp.where(rows[r] <= mid, 1.0, 0.0).astype(x.dtype)
-                                      for r in range(rows_per_block)], jnp.add)
-
-        if nb == 1:
-            return block(0, jnp.zeros_like(mid))
-        return jax.lax.fori_loop(0, nb, block, jnp.zeros_like(mid))
+        """How many entries of each column are ``<= mid (N,)``, as row adds with the
+        comparisons in their loop (`row_reduce`; an axis-0 integer sum is emitted as a
+        reduce-window kernel: ~90 us per pass at K = 50, 16 384 px, and 14x that when LLVM
+        does not vectorise it, at -O1)."""
+        return row_reduce(x, jnp.add, 0.0,
+                          each=lambda r: jnp.where(r <= mid, 1.0, 0.0).astype(x.dtype))
 
     def body(_, c):
         lo, hi = c
@@ -220,19 +209,29 @@ def _unrolled(rows, op):
     return out
 
 
-def row_reduce(x, op, init):
+def row_reduce(x, op, init, each=None):
     """``op``-reduction over the leading axis of ``x (K, N)`` (``op`` elementwise,
     associative, with identity ``init``), written as elementwise ops over the rows: unrolled
     for K ≤ 8, else a ``fori_loop`` over blocks of 8 rows (the traced size does not depend on
     K). XLA:CPU hands an axis-0 float reduction to a library kernel that is slow for a short
-    reduced axis (see the module table)."""
+    reduced axis (see the module table). With ``each``, an elementwise function of a row
+    ``(N,)``, the rows ``each(x[k])`` are reduced, each computed in the loop that reduces it
+    (not stored as a ``(K, N)`` array first; padding rows are left out)."""
     k, n = x.shape
     if k <= 8:
-        return _unrolled(x, op)
+        return _unrolled(x if each is None else [each(r) for r in x], op)
     nb = -(-k // 8)
     xb = jnp.pad(x, ((0, nb * 8 - k), (0, 0)), constant_values=init).reshape(nb, 8, n)
-    return jax.lax.fori_loop(0, nb, lambda j, acc: _unrolled([acc, *xb[j]], op),
-                             jnp.full((n,), init, x.dtype))
+    if each is None:
+        return jax.lax.fori_loop(0, nb, lambda j, acc: _unrolled([acc, *xb[j]], op),
+                                 jnp.full((n,), init, x.dtype))
+    dtype = jax.eval_shape(each, x[0]).dtype
+
+    def block(j, acc):
+        rows = [jnp.where(j * 8 + r < k, each(xb[j, r]), init).astype(dtype) for r in range(8)]
+        return _unrolled([acc, *rows], op)
+
+    return jax.lax.fori_loop(0, nb, block, jnp.full((n,), init, dtype))
 
 
 def paired_sums(pairs):
