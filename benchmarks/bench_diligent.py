@@ -4,6 +4,8 @@ An object folder is one holding ``filenames.txt``, ``light_directions.txt``,
 ``light_intensities.txt``, ``mask.png`` and ``Normal_gt.mat`` (the layout of Shi et al.,
 CVPR 2016; see `jaxps.io.load_diligent`, which divides by the light intensities and reads the
 ground truth from ``Normal_gt.mat``). Colour images are solved on their grey (channel mean).
+The observations the loader finds saturated (any channel at the sensor's ceiling, before the
+intensities are divided out: ``Dataset.saturated``) are left out by every method.
 No data ships with jaxps: download DiLiGenT and point ROOT at it (``pmsData/``).
 
 Per object and method: the mean and median angular error against ``Normal_gt.mat`` over the
@@ -67,11 +69,18 @@ def object_name(folder: Path) -> str:
     return (name[:-3] if name.upper().endswith("PNG") and len(name) > 3 else name).lower()
 
 
-def run_method(name: str, images, lights, mask, jaxps_kwargs) -> np.ndarray:
-    """Normals ``(H, W, 3)`` of method ``name`` (zero where not solved)."""
+def run_method(name: str, images, lights, mask, jaxps_kwargs, saturated=None) -> np.ndarray:
+    """Normals ``(H, W, 3)`` of method ``name`` (zero where not solved). ``saturated``: the
+    observations the loader found clipped (bool, the images' shape, or ``None``), left out
+    by every method: NaN for the baselines (which use finite observations only), the
+    ``saturation`` argument of jaxps (once the light intensities are divided out, clipped
+    values are no longer at one level that a solver could detect)."""
     if name in BASELINES:
         out = np.zeros(mask.shape + (3,))
-        out[mask] = BASELINES[name](images[:, mask], lights).normals
+        obs = images[:, mask]
+        if saturated is not None:
+            obs = np.where(saturated[:, mask], np.nan, obs)
+        out[mask] = BASELINES[name](obs, lights).normals
         return out
     if name.startswith("jaxps:"):
         import jaxps
@@ -81,8 +90,10 @@ def run_method(name: str, images, lights, mask, jaxps_kwargs) -> np.ndarray:
         if map_name == "auto":
             from bench_robust import auto_solve
 
-            return auto_solve(images, lights, mask, jaxps_kwargs)[0]
-        res = jaxps.solve(images, lights, rf.by_name(map_name), mask=mask, **jaxps_kwargs)
+            return auto_solve(images, lights, mask, jaxps_kwargs, saturation=saturated)[0]
+        sat = {} if saturated is None else {"saturation": saturated}
+        res = jaxps.solve(images, lights, rf.by_name(map_name), mask=mask,
+                          **{**sat, **jaxps_kwargs})
         return np.asarray(res.normals)
     raise ValueError(f"unknown method {name!r}: one of {', '.join(BASELINES)} or jaxps:<map>")
 
@@ -92,6 +103,7 @@ def score(folder: Path, methods, jaxps_kwargs) -> dict:
 
     ds = load_diligent(folder, grey=True)
     images = np.asarray(ds.images, dtype=np.float32)
+    saturated = None if ds.saturated is None or not ds.saturated.any() else ds.saturated
     gt = ds.normals_gt
     valid = np.linalg.norm(gt, axis=-1) > 0
     mask = ds.mask & valid
@@ -99,7 +111,7 @@ def score(folder: Path, methods, jaxps_kwargs) -> dict:
            "pixels": int(mask.sum()), "methods": {}}
     for m in methods:
         t = time.perf_counter()
-        n = run_method(m, images, ds.lights, mask, jaxps_kwargs)
+        n = run_method(m, images, ds.lights, mask, jaxps_kwargs, saturated)
         dt = time.perf_counter() - t
         e = angular_errors(n[mask], gt[mask])
         out["methods"][m] = {"mean": float(e.mean()), "median": float(np.median(e)),

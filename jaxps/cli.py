@@ -311,7 +311,8 @@ def _check_integrate_camera(args, camera) -> None:
                          "perspective camera (K.txt / --intrinsics): use auto or bilateral")
 
 
-def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=None):
+def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=None,
+              saturation=None):
     """``--map auto``: `jaxps.fit.auto_map` (robust joint fits of three-lobed maps with a
     Torrance–Sparrow, Trowbridge–Reitz and Phong lobe on a subsample, chosen by BIC)."""
     try:
@@ -322,7 +323,8 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
             "choose a named map"
         ) from None
     try:
-        res = auto_map(images_grey, lights, mask=mask, imax=imax, robust=robust, views=views)
+        res = auto_map(images_grey, lights, mask=mask, imax=imax, robust=robust, views=views,
+                       saturation=saturation)
     except ValueError as e:
         from .io import DataError
 
@@ -529,14 +531,14 @@ def _cmd_solve(args, job: bool = False) -> int:
     channel_maps = None
     if per_channel:
         channel_maps = [rmap] * images.shape[-1] if rmap is not None else [
-            _auto_map(images[..., c] if sat_colour is None else
-                      np.where(sat_colour[..., c], 0.0, images[..., c]), lights, mask,
-                      args.imax, sys.stdout, robust=robust, views=views_img)[0]
+            _auto_map(images[..., c], lights, mask, args.imax, sys.stdout, robust=robust,
+                      views=views_img,
+                      saturation=None if sat_colour is None else sat_colour[..., c])[0]
             for c in range(images.shape[-1])]
         rmap = channel_maps[0]
     elif rmap is None:  # saturated observations as shadowed (the fit drops those)
-        rmap, fit = _auto_map(grey if not n_sat else np.where(sat_grey, 0.0, grey), lights,
-                              mask, args.imax, sys.stdout, robust=robust, views=views_img)
+        rmap, fit = _auto_map(grey, lights, mask, args.imax, sys.stdout, robust=robust,
+                              views=views_img, saturation=sat_grey if n_sat else None)
     if args.map == "auto":
         release_freed_memory()  # the fits' compilations (jaxps._heap)
     eq = f"normalized eq. (17), I_max = {args.imax:g}" if args.imax else "unnormalized eq. (16)"

@@ -133,3 +133,30 @@ def test_auto_map_shares_only_without_named_parameters(monkeypatch, kwargs, shar
         jaxps.fit.auto_map(np.ones((6, 4, 4), np.float32), lights, **kwargs)
     assert sorted(seen) == sorted(jaxps.fit.AUTO_FAMILIES)
     assert all(isinstance(m.lobes[0], ForescatterFamilyLobe) == shared for m in seen.values())
+
+
+def test_auto_map_leaves_the_saturated_observations_out():
+    """Clipped highlights whose light intensities a loader has divided out are at no common
+    level (``saturation="auto"`` cannot find them); given as ``saturation=``, they are left
+    out of the fit, which then recovers the family and its roughness. (Measured without the
+    argument: the fit picks the Phong family on these images.)"""
+    lights = np.asarray(jaxps.lights.dome(12, max_zenith_deg=45))
+    s = jaxps.surfaces.sphere(20)
+    truth = rf.three_lobed(rf.TorranceSparrowLobe(1.0, 3.0), 0.5, 0.0)
+    images = np.asarray(jaxps.render(s.normals, lights, truth, imax=1.0, mask=s.mask))
+    gain = np.random.default_rng(0).uniform(0.7, 1.3, len(lights)).astype(np.float32)
+    raw = images * gain[:, None, None]
+    ceiling = 0.8 * images.max()
+    saturated = raw >= ceiling
+    assert 0.02 < saturated.mean() < 0.04
+    loaded = np.minimum(raw, ceiling) / gain[:, None, None]  # as a loader returns them
+    am = jaxps.fit.auto_map(loaded, lights, mask=s.mask, n_pixels=120, saturation=saturated)
+    assert am.name == "torrance-sparrow"
+    assert float(am.rmap.lobes[0].roughness) == pytest.approx(3.0, rel=0.02)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((6, 4, 4)), np.zeros((6, 4), bool)])
+def test_auto_map_refuses_a_saturation_mask_of_another_shape_or_type(bad):
+    lights = np.asarray(jaxps.lights.dome(6, max_zenith_deg=40))
+    with pytest.raises(ValueError, match="saturation must be a bool array of the images' shape"):
+        jaxps.fit.auto_map(np.ones((6, 4, 4), np.float32), lights, saturation=bad)

@@ -90,6 +90,7 @@ def auto_map(
     robust: bool = True,
     seed: int = 0,
     views: ArrayLike | None = None,
+    saturation: ArrayLike | None = None,
     **fit_kwargs,
 ) -> AutoMap:
     """Choose and fit a reflectance map from ``images (K, H, W)`` (or ``(K, N)``) under
@@ -99,19 +100,33 @@ def auto_map(
     $I_{\\max}$ (eq. 17) or ``None``; ``families`` map names (`jaxps.reflectance.MAP_NAMES`);
     ``n_pixels`` the subsample size; ``robust`` outlier-aware inner solves; ``seed`` of the
     subsample; ``views`` the per-pixel unit view vectors ``(H, W, 3)`` of a perspective
-    camera (`jaxps.Camera.view_vectors`; default orthographic); ``fit_kwargs`` passed to
+    camera (`jaxps.Camera.view_vectors`; default orthographic); ``saturation`` the saturated
+    observations, bool, the images' shape (e.g. ``Dataset.saturated`` of `jaxps.io`; for a
+    colour dataset fitted on its grey, ``saturated.any(axis=-1)``): left out of the fit like
+    shadowed ones (their values are taken as 0, below the shadow threshold; clipped values
+    would bend the lobe, and once the loader has divided out the light intensities they are
+    no longer at one level the solver could detect); ``fit_kwargs`` passed to
     [`joint`][jaxps.fit.joint] (e.g. ``max_steps``, ``n_starts``, ``ftol``: default
     `AUTO_FTOL`). The three forescatter families are fitted as one map type (one
     compilation, module docs), except when ``fit_kwargs`` has ``fixed``, ``transforms`` or
     ``starts``, which name the families' own parameters.
 
     **Returns** an [`AutoMap`][jaxps.fit.AutoMap]. **Raises** ``ValueError`` when no pixel
-    of the mask has finite observations, or for an unknown family name.
+    of the mask has finite observations, for an unknown family name, or for a
+    ``saturation`` that is not a bool array of the images' shape.
     """
     from ..reflectance import by_name
 
     t0 = time.perf_counter()
     images = np.asarray(images)
+    if saturation is not None:
+        sat = np.asarray(saturation)
+        if sat.shape != images.shape or sat.dtype != bool:
+            raise ValueError(
+                f"auto_map: saturation must be a bool array of the images' shape "
+                f"{images.shape}, got {sat.dtype} {sat.shape} (for colour images fitted on "
+                "their grey: saturated.any(axis=-1))")
+        images = np.where(sat, np.zeros((), images.dtype), images)
     k = images.shape[0]
     flat = images.reshape(k, -1)
     inside = np.ones(flat.shape[1], bool) if mask is None else np.asarray(mask, bool).ravel()
