@@ -86,15 +86,16 @@ def _solve_note(res, mask) -> str:
 
 def auto_solve(images, lights, mask, kwargs, saturation=None):
     """``jaxps solve --map auto``: `jaxps.fit.auto_map` (what jaxps/cli.py ``_auto_map``
-    calls), then `jaxps.solve` with the chosen map, robust as the command line's default;
+    calls), then `jaxps.solve_models` with the chosen map and its alternatives (none on a
+    single-material scene: then one `jaxps.solve`), robust as the command line's default;
     ``saturation``: ``None`` (the solver finds a clipped plateau itself) or the saturated
     observations (bool, the images' shape), left out of both."""
     from jaxps.fit import auto_map
 
     fit = auto_map(images, lights, mask=mask, saturation=saturation)
     sat = {} if saturation is None else {"saturation": saturation}
-    res = jaxps.solve(images, lights, fit.rmap, mask=mask,
-                      **{"robust": True, **sat, **kwargs})
+    res = jaxps.solve_models(images, lights, (fit.rmap, *fit.alternatives), mask=mask,
+                             **{"robust": True, **sat, **kwargs})
     return np.asarray(res.normals), (f"{_solve_note(res, mask)}, {fit.name}, fit "
                                      f"{fit.seconds:.1f} s")
 

@@ -27,5 +27,6 @@ from .solver import Status as Status
 from .solver import enable_compilation_cache as enable_compilation_cache
 from .solver import lambertian_ls as lambertian_ls
 from .solver import solve as solve
+from .solver import solve_models as solve_models
 
 __version__ = "0.1.0"

@@ -312,9 +312,11 @@ def _check_integrate_camera(args, camera) -> None:
 
 
 def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=None,
-              saturation=None):
+              saturation=None, with_alternatives=False):
     """``--map auto``: `jaxps.fit.auto_map` (robust joint fits of three-lobed maps with a
-    Torrance–Sparrow, Trowbridge–Reitz and Phong lobe on a subsample, chosen by BIC)."""
+    Torrance–Sparrow, Trowbridge–Reitz and Phong lobe on a subsample, chosen by BIC):
+    ``(rmap, fit)``, with ``with_alternatives`` also the maps to choose per pixel besides it
+    (``AutoMap.alternatives``; without, the material check is not run)."""
     try:
         from .fit import auto_map
     except ImportError as e:
@@ -324,7 +326,7 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
         ) from None
     try:
         res = auto_map(images_grey, lights, mask=mask, imax=imax, robust=robust, views=views,
-                       saturation=saturation)
+                       saturation=saturation, materials=with_alternatives)
     except ValueError as e:
         from .io import DataError
 
@@ -333,6 +335,14 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
           f"({res.seconds:.1f} s); chosen by BIC: {res.name}", file=out_stream)
     print(str(res.comparison), file=out_stream)
     print(str(res.fit.report), file=out_stream)
+    if res.alternatives:
+        print(f"materials: the map's diffuse part explains {100 * res.diffuse_fraction:.1f} % "
+              "of the subsample clearly better (a surface matte or differently shiny in "
+              "places): the map was refitted on the rest, and each pixel is solved with the "
+              "map or its diffuse part, whichever explains more of its observations "
+              "(jaxps.solve_models)", file=out_stream)
+    if with_alternatives:
+        return res.rmap, res.fit, res.alternatives
     return res.rmap, res.fit
 
 
@@ -442,6 +452,10 @@ def _report_solve(args, summary, settings, robust, depth, t_start, *, gt=None, n
         print(f"inliers: {100 * settings['inliers']['inlier_fraction']:.2f} % of "
               f"{settings['inliers']['observations_usable']} usable observations "
               "(outlier_fraction.png)")
+    if settings.get("materials"):
+        frac = settings["materials"]["pixel_fraction"]
+        print(f"materials: {100 * frac[0]:.1f} % of the solved pixels with the fitted map, "
+              f"{100 * sum(frac[1:]):.1f} % with its diffuse part")
     if gt is not None:
         _, es = angular_error_stats(normals, gt, mask)
         print(f"angular error vs ground truth [deg] over {es['count']} pixels "
@@ -536,9 +550,12 @@ def _cmd_solve(args, job: bool = False) -> int:
                       saturation=None if sat_colour is None else sat_colour[..., c])[0]
             for c in range(images.shape[-1])]
         rmap = channel_maps[0]
-    elif rmap is None:  # saturated observations as shadowed (the fit drops those)
-        rmap, fit = _auto_map(grey, lights, mask, args.imax, sys.stdout, robust=robust,
-                              views=views_img, saturation=sat_grey if n_sat else None)
+    alternatives = ()
+    if rmap is None:  # --map auto on grey; the saturated observations dropped by the fit too
+        # (the per-pixel choice among maps needs the whole image: not in a distributed job)
+        rmap, fit, alternatives = _auto_map(
+            grey, lights, mask, args.imax, sys.stdout, robust=robust, views=views_img,
+            saturation=sat_grey if n_sat else None, with_alternatives=not job)
     if args.map == "auto":
         release_freed_memory()  # the fits' compilations (jaxps._heap)
     eq = f"normalized eq. (17), I_max = {args.imax:g}" if args.imax else "unnormalized eq. (16)"
@@ -565,7 +582,14 @@ def _cmd_solve(args, job: bool = False) -> int:
                                                   grey.dtype, in_place=True)
                 grey = grey.reshape(k, h, w)
                 sat_kw = dict(saturation=level, shadow_threshold=thr)
-            res = ps_solve(grey, lights, rmap, progress=bar, **sat_kw, **kw)
+            if alternatives:
+                from .solver import solve_models
+
+                kw.pop("distributed")
+                res = solve_models(grey, lights, (rmap, *alternatives), progress=bar,
+                                   **sat_kw, **kw)
+            else:
+                res = ps_solve(grey, lights, rmap, progress=bar, **sat_kw, **kw)
     except ValueError as e:  # lights/images the solver cannot use (coplanar, K < 3, ...)
         raise DataError(args.data, f"cannot solve: {e}", "check the lights and the images") \
             from None
@@ -594,8 +618,11 @@ def _cmd_solve(args, job: bool = False) -> int:
         albedo = np.where(solved[..., None], channel_albedo_pc, 0.0).astype(np.float32)
     elif colour:
         views = camera.view_vectors((h, w), np.float32) if perspective else None
-        shading = np.asarray(rmap.image(np.asarray(lights, np.float32),
-                                        np.where(solved[..., None], normals, 0.0), views))
+        n_solved = np.where(solved[..., None], normals, 0.0)
+        shading = np.asarray(rmap.image(np.asarray(lights, np.float32), n_solved, views))
+        for j, alt in enumerate(alternatives, 1):  # each pixel with the map it was solved with
+            shading = np.where(np.asarray(res.model)[None] == j, np.asarray(alt.image(
+                np.asarray(lights, np.float32), n_solved, views)), shading)
         albedo = channel_albedo(images, shading, mask=solved)
 
     inliers = outliers = None
@@ -605,9 +632,19 @@ def _cmd_solve(args, job: bool = False) -> int:
         inside = status != int(Status.MASKED)
         inliers = (int(used[inside].sum()), int(kept[inside].sum()))
         outliers = np.asarray(res.outlier_fraction())
+    extra = None
+    if alternatives:
+        model = np.asarray(res.model)[solved]
+        extra = {"materials": {
+            "maps": ["fitted map", *["diffuse part"] * len(alternatives)],
+            "alternatives_repr": [_map_text(a) for a in alternatives],
+            "pixel_fraction": [float(np.mean(model == j)) if model.size else 0.0
+                               for j in range(1 + len(alternatives))],
+        }}
     settings = _solve_settings(
         args, layout, rmap, robust, camera, perspective, lights, inliers=inliers, fit=fit,
-        per_channel_maps=[_map_text(m) for m in channel_maps] if per_channel else None)
+        per_channel_maps=[_map_text(m) for m in channel_maps] if per_channel else None,
+        extra=extra)
     status_names = {int(s): s.name for s in Status}
     summary = write_results(
         args.out, normals, mask=mask, imax=imax, albedo=albedo, depth=depth, status=status,

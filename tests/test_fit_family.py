@@ -160,3 +160,32 @@ def test_auto_map_refuses_a_saturation_mask_of_another_shape_or_type(bad):
     lights = np.asarray(jaxps.lights.dome(6, max_zenith_deg=40))
     with pytest.raises(ValueError, match="saturation must be a bool array of the images' shape"):
         jaxps.fit.auto_map(np.ones((6, 4, 4), np.float32), lights, saturation=bad)
+
+
+def test_auto_map_finds_a_surface_matte_in_places():
+    """Shiny on the left half, matte on the right: the first fit's diffuse part explains
+    the matte pixels clearly better, so the map is refitted on the others and its diffuse
+    part is offered per pixel (`jaxps.solve_models`); on the single-material sphere of
+    the test above nothing is offered."""
+    lights = np.asarray(jaxps.lights.dome(12, max_zenith_deg=45))
+    s = jaxps.surfaces.sphere(20)
+    truth = rf.three_lobed(rf.TorranceSparrowLobe(1.0, 3.0), 0.5, 0.0)
+    left = np.arange(20)[None, :] * np.ones((20, 1)) < 10
+    images = np.where(
+        left[None], np.asarray(jaxps.render(s.normals, lights, truth, imax=1.0, mask=s.mask)),
+        np.asarray(jaxps.render(s.normals, lights, truth.diffuse_part(), imax=1.0,
+                                mask=s.mask)))
+    am = jaxps.fit.auto_map(images, lights, mask=s.mask, n_pixels=120)
+    assert am.diffuse_fraction > jaxps.fit._auto.MIXED_FRACTION
+    assert len(am.alternatives) == 1
+    assert float(am.alternatives[0].lobes[0].albedo) == 0.0
+    res = jaxps.solve_models(images, lights, (am.rmap, *am.alternatives), mask=s.mask,
+                             robust=True)
+    err = np.asarray(jaxps.geometry.angular_error_deg(res.normals, s.normals))[s.mask]
+    alone = jaxps.solve(images, lights, am.rmap, mask=s.mask, robust=True)
+    err_alone = np.asarray(jaxps.geometry.angular_error_deg(alone.normals, s.normals))[s.mask]
+    assert np.mean(err) < 0.2 * np.mean(err_alone)
+    assert np.max(err) < 0.5
+    single = np.asarray(jaxps.render(s.normals, lights, truth, imax=1.0, mask=s.mask))
+    am1 = jaxps.fit.auto_map(single, lights, mask=s.mask, n_pixels=120)
+    assert am1.alternatives == () and am1.diffuse_fraction < jaxps.fit._auto.MIXED_FRACTION

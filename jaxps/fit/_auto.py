@@ -11,7 +11,19 @@ benchmarks):
    outer loss runs over their inliers, so cast shadows and highlights the map cannot
    explain do not bend the lobe;
 3. model selection by BIC ([`compare_models`][jaxps.fit.compare_models]): the family with
-   the lowest $M\ln(\mathrm{RSS}/M) + k\ln M$ over its used observations wins.
+   the lowest $M\ln(\mathrm{RSS}/M) + k\ln M$ over its used observations wins;
+4. **materials** (``materials=True``): the subsample is solved with the chosen map and with
+   its diffuse part (`MLobedMap.diffuse_part`: the forescatter lobe off) and each pixel
+   scored by [`jaxps.solve_models`][]' consensus. One fitted map rarely explains a whole
+   real object: where the surface is matte, or shiny with a lobe the map does not have,
+   the diffuse part with outlier rejection explains the pixel better. If it does so clearly
+   (by more than `jaxps.solver._choose.CHOICE_MARGIN` outliers) at `MIXED_FRACTION` of the
+   subsample or more, steps 2–3 run again on the other pixels, and the result names the
+   diffuse part in ``alternatives``: solve with ``jaxps.solve_models(images, lights,
+   (am.rmap, *am.alternatives))`` (what ``jaxps solve --map auto`` does). Measured on a
+   two-material scene (module docs of `jaxps.solver._choose`): 0.86° → 0.14° mean error;
+   on the single-material stress scenes the diffuse part wins clearly at ≤ 0.1 % of the
+   pixels, and nothing changes.
 
 The three forescatter families are fitted as one map type whose lobe's profile is chosen by
 a traced field ([`jaxps.fit._family`]), so their inner solves, start tables and outer
@@ -49,6 +61,11 @@ AUTO_FAMILIES = ("torrance-sparrow", "trowbridge-reitz", "phong")
 #: normals (mean error 0.115° vs 0.116°, broad scene, K = 96).
 AUTO_FTOL = 1e-3
 
+#: The fraction of the subsample at which the diffuse part of the fitted map must explain the
+#: pixels clearly better for ``auto_map`` to refit on the others (module docs, step 4).
+#: Measured: 35 % on a two-material scene, at most 0.1 % on single-material ones.
+MIXED_FRACTION = 0.05
+
 
 @dataclasses.dataclass(frozen=True)
 class AutoMap:
@@ -61,6 +78,12 @@ class AutoMap:
     comparison: ModelComparison
     pixels: np.ndarray
     seconds: float
+    alternatives: tuple = ()
+    """Maps to choose per pixel besides ``rmap`` (module docs, step 4): ``(diffuse part,)``
+    when the surface looked mixed, else empty."""
+    diffuse_fraction: float = 0.0
+    """The fraction of the subsample that the first fit's diffuse part explained clearly
+    better (step 4; 0 without the check)."""
 
     @property
     def fit(self):
@@ -91,6 +114,7 @@ def auto_map(
     seed: int = 0,
     views: ArrayLike | None = None,
     saturation: ArrayLike | None = None,
+    materials: bool = True,
     **fit_kwargs,
 ) -> AutoMap:
     """Choose and fit a reflectance map from ``images (K, H, W)`` (or ``(K, N)``) under
@@ -105,7 +129,8 @@ def auto_map(
     colour dataset fitted on its grey, ``saturated.any(axis=-1)``): left out of the fit like
     shadowed ones (their values are taken as 0, below the shadow threshold; clipped values
     would bend the lobe, and once the loader has divided out the light intensities they are
-    no longer at one level the solver could detect); ``fit_kwargs`` passed to
+    no longer at one level the solver could detect); ``materials`` the check of step 4
+    (module docs); ``fit_kwargs`` passed to
     [`joint`][jaxps.fit.joint] (e.g. ``max_steps``, ``n_starts``, ``ftol``: default
     `AUTO_FTOL`). The three forescatter families are fitted as one map type (one
     compilation, module docs), except when ``fit_kwargs`` has ``fixed``, ``transforms`` or
@@ -150,10 +175,44 @@ def auto_map(
             raise ValueError(f"auto_map: views must give one vector per pixel "
                              f"({flat.shape[1]}), got shape {np.shape(views)}")
         kwargs["views"] = v[sel]
-    comparison = compare_models(flat[:, sel], lights, maps, **kwargs)
+    sub = flat[:, sel]
+    comparison = compare_models(sub, lights, maps, **kwargs)
+    mixed, fraction = False, 0.0
+    if materials:
+        wins, fraction = _diffuse_wins(sub, lights, comparison, kwargs)
+        if fraction >= MIXED_FRACTION:  # refit on the pixels the map explains (step 4)
+            comparison = compare_models(sub, lights, maps, mask=~wins, **kwargs)
+            mixed = True
     comparison = dataclasses.replace(comparison, fits={
         name: as_family_fit(res) if name in shared else res
         for name, res in comparison.fits.items()})
     best = comparison.rows[0]["name"]
-    return AutoMap(rmap=comparison.fits[best].rmap, name=best, comparison=comparison,
-                   pixels=sel, seconds=time.perf_counter() - t0)
+    rmap = comparison.fits[best].rmap
+    return AutoMap(rmap=rmap, name=best, comparison=comparison, pixels=sel,
+                   seconds=time.perf_counter() - t0,
+                   alternatives=(rmap.diffuse_part(),) if mixed else (),
+                   diffuse_fraction=fraction)
+
+
+def _diffuse_wins(sub, lights, comparison: ModelComparison, kwargs):
+    """``(wins, fraction)``: ``(N,)`` bool, the subsample's pixels that the chosen fit's
+    diffuse part explains clearly better (`jaxps.solve_models` with the map and its diffuse
+    part, solved as the fit's inner solves are: the same compiled solver), and their
+    fraction of the solved pixels. None for a map without a diffuse part."""
+    from ..solver import solve_models
+
+    fit = comparison.fits[comparison.rows[0]["name"]]
+    diffuse = getattr(fit.rmap, "diffuse_part", None)
+    n = sub.shape[1]
+    if diffuse is None:
+        return np.zeros(n, bool), 0.0
+    kw = {"robust": kwargs.get("robust", False),
+          "multistart": kwargs.get("inner_multistart", True),
+          "chunk_size": 1 << (max(n, 1) - 1).bit_length() if n < 65536 else 16384}
+    for key in ("imax", "views", "shadow_threshold"):
+        if kwargs.get(key) is not None:
+            kw[key] = kwargs[key]
+    res = solve_models(sub, lights, (fit.rmap, diffuse()), **kw)
+    wins = np.asarray(res.model).reshape(-1) == 1
+    solved = np.linalg.norm(np.asarray(res.normals).reshape(-1, 3), axis=-1) > 0
+    return wins, float(np.mean(wins[solved])) if solved.any() else 0.0

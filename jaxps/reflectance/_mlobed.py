@@ -152,6 +152,20 @@ class MLobedMap(AbstractMLobedMap):
     def backscatter(self):
         return self.b
 
+    def diffuse_part(self) -> MLobedMap:
+        r"""The map's diffuse part: the same map with the albedo of every lobe not around
+        the light (the forescatter and backscatter lobes: $p_j \ne i$) and the constant
+        $b$ set to 0, i.e. $R = \sum_{p_j = i}\rho_j\, i^\top n$ (Lambertian). The same
+        pytree structure with other values, so the solver does not compile again for it
+        (`jaxps.solve_models`: per-pixel choice between a fitted map and its diffuse part,
+        for surfaces that are shiny in places)."""
+        out = self
+        for j, lobe in enumerate(self.lobe_terms):
+            if type(lobe.direction) is not LightDirection:
+                out = eqx.tree_at(lambda m, j=j: m.lobe_terms[j].albedo, out,
+                                  jnp.zeros_like(lobe.albedo))
+        return eqx.tree_at(lambda m: m.b, out, jnp.zeros_like(self.b))
+
 
 class Lambertian(AbstractMLobedMap):
     r"""Lambertian map $R = \rho\, i^\top n$ for $i^\top n > 0$, else 0: the one-lobe member

@@ -50,6 +50,9 @@ class SolveResult(eqx.Module):
     """With ``robust=True``: which observations were kept as inliers (``False``: unusable,
     or rejected as an outlier: a cast shadow, a highlight the map does not explain);
     ``None`` otherwise."""
+    model: Int[Array, "*S"] | None = None
+    """With [`jaxps.solve_models`][]: the index of the map each pixel was solved with
+    (int8); ``None`` otherwise."""
     backend: str = eqx.field(static=True, default="fused")
     normalized: bool = eqx.field(static=True, default=False)
 

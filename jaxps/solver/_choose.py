@@ -1,0 +1,237 @@
+r"""Per-pixel choice among several reflectance maps: [`solve_models`][jaxps.solve_models].
+
+One fitted map rarely explains a whole real object: a painted or multi-material surface is
+shiny in some places and matte in others. `solve_models` solves the images with every map of
+a list and keeps, per pixel, the solution that explains the most of its observations, by the
+truncated-quadratic *consensus score* (MSAC; Torr and Zisserman, "MLESAC", *CVIU* 78, 2000)
+
+$$S = \sum_l \min\big((u_l/\tau)^2,\ 1\big),\qquad e_l = s R_l(n) - I_l,\qquad
+\tau = 3\hat\sigma_{px},$$
+
+with $u_l = |e_l|$ on the usable observations (valid, above the shadow threshold, below the
+saturation level) and $u_l = \max(e_l, 0)$ on the shadowed ones (a model that lights a dark
+observation pays for it), $\hat\sigma_{px} = \max(\hat\sigma, 10^{-3} I_{px})$, $I_{px}$ the
+pixel's brightest usable value, and $\hat\sigma$ the image noise: the user's ``noise_std``,
+else the smaller of Immerkær's estimate and the lowest, over the maps, of the median RMS
+residual of their ``ok`` pixels. Each observation counts at most 1, so an observation that a
+map cannot explain (a highlight under a matte map, a cast shadow under any) costs one
+*outlier* whatever its size, and a map that explains it costs less.
+
+A pixel keeps the first map's solution unless a later one scores lower by more than
+``margin`` outliers (default `CHOICE_MARGIN`) and is ``ok`` (or the kept one is not):
+the list is in order of preference. Measured on a two-material 96-light scene (256²;
+Cook–Torrance m = 0.08 on 45 % of the sphere, m = 0.3 on 45 %, a matte band between,
+16-bit, cast shadows; ``benchmarks`` renderer): ``jaxps solve --map auto`` mean error 0.86°
+with the one fitted map, 0.14° with the fitted map and its diffuse part chosen per pixel and
+the map refitted where it wins (`jaxps.fit.auto_map`), against L1-IRLS 0.67° and trimmed
+LS 0.58°; on single-material scenes the diffuse part wins clearly at ≤ 0.1 % of the pixels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..reflectance import AbstractReflectanceMap
+from ._observations import SHADOW_FRACTION, auto_saturation, image_peak
+from ._result import SolveResult
+
+__all__ = ["solve_models", "consensus_scores", "CHOICE_MARGIN", "CHOICE_SIGMAS"]
+
+#: A later map replaces an earlier one's solution only if its consensus score is lower by more
+#: than this many outliers (module docs).
+CHOICE_MARGIN = 1.0
+#: The truncation of the consensus score: this many noise standard deviations.
+CHOICE_SIGMAS = 3.0
+#: The floor of the per-pixel noise scale, relative to the pixel's brightest usable value.
+CHOICE_FLOOR = 1e-3
+#: Pixels per compiled scoring call (one compilation for any image size).
+_SCORE_CHUNK = 16384
+
+
+@eqx.filter_jit
+def _score_chunk(rmap, lights, images, normals, imax, usable, dark, tau, views):
+    """Consensus scores ``(n,)`` of one chunk: ``images, usable, dark (K, n)``, ``normals
+    (n, 3)``, ``imax, tau (n,)``, ``views (3, n)`` or ``None``."""
+    r = rmap.shading(lights, normals.T, (), views)[0]
+    e = imax[None, :] * r - images
+    u = jnp.where(usable, jnp.abs(e), jnp.where(dark, jnp.maximum(e, 0.0), 0.0))
+    u = u / tau[None, :]
+    return jnp.sum(jnp.minimum(u * u, 1.0), axis=0)
+
+
+def consensus_scores(images, lights, rmap, result: SolveResult, *, usable, dark, sigma,
+                     views=None) -> np.ndarray:
+    r"""The consensus score $S$ (module docs) of the solution ``result`` of ``rmap`` at every
+    pixel, ``(N,)`` float64 (``inf`` where nothing was solved). ``images, usable, dark``:
+    ``(K, N)`` (values, the usable observations, the shadowed ones); ``sigma``: the noise
+    scale, a float or ``(N,)``; ``views``: ``(N, 3)`` unit view vectors or ``None``."""
+    images = np.asarray(images)
+    k, n = images.shape
+    dtype = images.dtype if np.issubdtype(images.dtype, np.floating) else np.float32
+    normals = np.asarray(result.normals, dtype).reshape(n, 3)
+    imax = np.asarray(result.imax, dtype).reshape(n)
+    peak = np.max(np.where(usable, images, 0.0), axis=0, initial=0.0)
+    tau = CHOICE_SIGMAS * np.maximum(np.broadcast_to(np.asarray(sigma, np.float64), (n,)),
+                                     CHOICE_FLOOR * peak)
+    tau = np.where(tau > 0, tau, 1.0).astype(dtype)
+    lights = jnp.asarray(lights, dtype)
+    size = min(_SCORE_CHUNK, max(n, 1))
+    out = np.empty(n, np.float64)
+    for lo in range(0, n, size):
+        hi = min(lo + size, n)
+        pad = size - (hi - lo)
+
+        def part(a, axis=-1):
+            a = np.asarray(a)[..., lo:hi] if axis == -1 else np.asarray(a)[lo:hi]
+            if pad:  # the last chunk padded to the compiled size (padding scores dropped)
+                widths = [(0, 0)] * a.ndim
+                widths[axis if axis >= 0 else a.ndim + axis] = (0, pad)
+                a = np.pad(a, widths, constant_values=1 if a.dtype != bool else False)
+            return a
+
+        v = None if views is None else jnp.asarray(part(views, 0).T, dtype)
+        s = _score_chunk(rmap, lights, jnp.asarray(part(images), dtype), jnp.asarray(
+            part(normals, 0)), jnp.asarray(part(imax)), jnp.asarray(part(usable)),
+            jnp.asarray(part(dark)), jnp.asarray(part(tau)), v)
+        out[lo:hi] = np.asarray(s)[: hi - lo]
+    solved = np.linalg.norm(normals, axis=-1) > 0
+    return np.where(solved, out, np.inf)
+
+
+def _levels(images, shadow_threshold, saturation, k):
+    """``(usable, dark)``, each ``(K, N)`` bool, by the solver's rule
+    (`jaxps.solver._observations`): valid, above the shadow threshold (default
+    `SHADOW_FRACTION` of the peak) and not saturated (a level, ``"auto"``: the plateau rule,
+    or a bool array of the images' shape); dark: valid and at or below the threshold."""
+    peak, n_peak, n_valid = image_peak(images)
+    thr = SHADOW_FRACTION * peak if shadow_threshold is None else float(shadow_threshold)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(images) & (images >= 0)
+    sat = np.zeros(images.shape, bool)
+    if isinstance(saturation, str):
+        level = auto_saturation(peak, n_peak, n_valid, k)
+        if np.isfinite(level):
+            sat = images >= level
+    elif saturation is not None and np.ndim(saturation) == 0:
+        sat = images >= float(saturation)
+    elif saturation is not None:
+        sat = np.asarray(saturation, bool).reshape(images.shape)
+    with np.errstate(invalid="ignore"):
+        usable = valid & (images > thr) & ~sat
+        dark = valid & (images <= thr)
+    return usable, dark
+
+
+def _noise(images, shape, mask, usable, results, noise_std):
+    """The noise scale $\\hat\\sigma$ of the module docs (images' units)."""
+    if noise_std is not None:
+        return float(noise_std)
+    from ._noise import image_noise
+
+    sigma = image_noise(np.where(usable, images, 0.0), shape, mask)
+    for res in results:
+        ok = np.asarray(res.ok).reshape(-1)
+        if ok.any():
+            sigma = min(sigma, float(np.median(np.asarray(res.residual).reshape(-1)[ok])))
+    return sigma if np.isfinite(sigma) else 0.0
+
+
+def _select(results, choice):
+    """The fields of ``results`` (same shapes) taken per pixel from ``results[choice]``."""
+    def pick(*leaves):
+        out = leaves[0]
+        for j, leaf in enumerate(leaves[1:], 1):
+            c = choice == j
+            if leaf.shape[: c.ndim] == c.shape:  # (*S) or (*S, 3)
+                c = c.reshape(c.shape + (1,) * (leaf.ndim - c.ndim))
+            else:  # inliers (K, *S)
+                c = c[None]
+            out = jnp.where(c, leaf, out)
+        return out
+
+    return jax.tree_util.tree_map(pick, *results)
+
+
+def solve_models(
+    images,
+    lights,
+    maps: Sequence[AbstractReflectanceMap],
+    *,
+    margin: float = CHOICE_MARGIN,
+    **solve_kwargs,
+) -> SolveResult:
+    r"""Solve with every map of ``maps`` and keep, per pixel, the solution that explains the
+    most observations (module docs: the consensus score, the first map preferred unless a
+    later one is better by more than ``margin`` outliers).
+
+    **Arguments:** ``images (K, *S)``, ``lights (K, 3)`` as for [`jaxps.solve`][]; ``maps``
+    one or more reflectance maps, in order of preference (e.g. a fitted map and its diffuse
+    part, `jaxps.fit.AutoMap.alternatives`); ``margin`` in outliers (≥ 0);
+    ``solve_kwargs`` passed to every [`jaxps.solve`][] call (``mask``, ``robust``,
+    ``saturation``, ``shadow_threshold``, ``noise_std``, ``camera``, ``progress`` (one count
+    over all the solves), ...; the images must be in memory: no pixel source, sink or
+    distributed job).
+
+    **Returns** a [`SolveResult`][jaxps.SolveResult] whose fields are, per pixel, those of
+    the chosen map's solve, with ``model (*S)`` int8 the index in ``maps`` of that map.
+    Cost: one solve per map (maps of one structure share their compilation: a map with
+    other parameter values does not recompile) and one evaluation of each map.
+    """
+    maps = tuple(maps) if isinstance(maps, Sequence) else (maps,)
+    if not maps or not all(isinstance(m, AbstractReflectanceMap) for m in maps):
+        raise TypeError("solve_models: maps must be a non-empty sequence of jaxps reflectance "
+                        "maps, e.g. (fit.rmap, *fit.alternatives)")
+    if not (np.isfinite(margin) and margin >= 0):
+        raise ValueError(f"solve_models: margin must be a finite number ≥ 0, got {margin!r}")
+    for key in ("sink", "distributed"):
+        if solve_kwargs.get(key):
+            raise ValueError(f"solve_models: {key}= is not supported (each map's solution is "
+                             "scored over the whole image in memory); use jaxps.solve")
+    from ._solve import solve
+
+    progress = solve_kwargs.pop("progress", None)
+    results = []
+    for j, m in enumerate(maps):
+        kw = dict(solve_kwargs)
+        if progress is not None:  # one bar over all the solves
+            kw["progress"] = lambda done, total, j=j: progress(j * total + done,
+                                                               len(maps) * total)
+        results.append(solve(images, lights, m, **kw))
+    first = results[0]
+    shape = first.status.shape
+    if len(maps) == 1:
+        return eqx.tree_at(lambda r: r.model, first, jnp.zeros(shape, jnp.int8),
+                           is_leaf=lambda x: x is None)
+    arr = np.asarray(images)
+    k = arr.shape[0]
+    flat = arr.reshape(k, -1)
+    if not np.issubdtype(flat.dtype, np.floating):
+        flat = flat.astype(np.float32)
+    usable, dark = _levels(flat, solve_kwargs.get("shadow_threshold"),
+                           solve_kwargs.get("saturation", "auto"), k)
+    mask = solve_kwargs.get("mask")
+    sigma = _noise(flat, shape, mask, usable, results, solve_kwargs.get("noise_std"))
+    views = solve_kwargs.get("views")
+    camera = solve_kwargs.get("camera")
+    if views is None and camera is not None and getattr(camera, "is_perspective", False):
+        views = np.asarray(camera.view_vectors(shape, np.float32))
+    views = None if views is None else np.asarray(views).reshape(-1, 3)
+    scores = [consensus_scores(flat, lights, m, r, usable=usable, dark=dark, sigma=sigma,
+                               views=views) for m, r in zip(maps, results)]
+    choice = np.zeros(flat.shape[1], np.int8)
+    best = scores[0].copy()
+    best_ok = np.asarray(first.ok).reshape(-1).copy()
+    for j in range(1, len(maps)):
+        ok_j = np.asarray(results[j].ok).reshape(-1)
+        better = (scores[j] + margin < best) & (ok_j | ~best_ok)
+        choice = np.where(better, j, choice).astype(np.int8)
+        best = np.where(better, scores[j], best)
+        best_ok = np.where(better, ok_j, best_ok)
+    choice = jnp.asarray(choice.reshape(shape))
+    out = _select(results, choice)
+    return eqx.tree_at(lambda r: r.model, out, choice, is_leaf=lambda x: x is None)
