@@ -29,8 +29,11 @@ keywords to every jaxps call (for options the solver may grow). Two **bound** ro
 no method of its kind can beat on the render: Lambertian least squares on exactly the
 observations that are diffuse within 3σ (an oracle that knows the shadows and highlights),
 and the robust solve with the generating Cook–Torrance map itself. ``--scene`` picks the
-specular preset (`SCENES`): ``narrow`` (the issue's m = 0.08, F0 = 0.2) or ``broad``
-(m = 0.15, F0 = 0.5, k_s = 2). Errors are over the mask;
+specular preset (`SCENES`): ``narrow`` (the issue's m = 0.08, F0 = 0.2), ``broad``
+(m = 0.15, F0 = 0.5, k_s = 2), or ``mixed`` (`MIXED`: a surface of three materials in
+vertical bands, narrow on the left 45 %, matte in the middle 10 %, m = 0.3 with F0 = 0.5 and
+k_s = 0.5 on the right; its bound row solves each band with its own generating map).
+Errors are over the mask;
 unsolved pixels count as 90°. Times are wall-clock of one call (jaxps: the first call,
 compile included, and for the solve rows a second, warm call; px/s from the warm call where
 there is one).
@@ -39,6 +42,7 @@ there is one).
     python benchmarks/bench_robust.py --size 256 --lights 96 --write /tmp/stress
     python benchmarks/bench_robust.py --methods LS SBL "jaxps auto"
     python benchmarks/bench_robust.py --scene broad
+    python benchmarks/bench_robust.py --scene mixed --size 256 --lights 96
 """
 
 from __future__ import annotations
@@ -177,6 +181,40 @@ SCENES = {
 }
 
 
+#: The ``mixed`` scene: ``(first column, last column)`` as fractions of the width, and the
+#: Cook–Torrance parameters of each band (k_s = 0: matte).
+MIXED = (
+    ((0.0, 0.45), dict(roughness=0.08, f0=0.2, k_s=1.0)),
+    ((0.45, 0.55), dict(roughness=0.3, f0=0.5, k_s=0.0)),
+    ((0.55, 1.0), dict(roughness=0.3, f0=0.5, k_s=0.5)),
+)
+
+
+def render_mixed(size: int, k: int, *, noise: float = 0.003, seed: int = 0,
+                 return_truth: bool = False):
+    """The ``mixed`` scene (`MIXED`): `render_scene` once per material (the same geometry,
+    albedo, occluder and noise draw) and each band of columns taken from its own render.
+    Returns as `render_scene`; the truth has ``regions``, a list of ``(band mask (H, W),
+    generating map)``, instead of one ``rmap``."""
+    cols = np.arange(size)[None, :] * np.ones((size, 1)) / size
+    images = diffuse = None
+    regions, stats = [], {}
+    for (lo, hi), preset in MIXED:
+        out = render_scene(size, k, noise=noise, seed=seed, return_truth=True, **preset)
+        band = (cols >= lo) & (cols < hi)
+        images = out[0].copy() if images is None else np.where(band[None], out[0], images)
+        diffuse = out[5]["diffuse"].copy() if diffuse is None else np.where(
+            band[None], out[5]["diffuse"], diffuse)
+        regions.append((band, out[5]["rmap"]))
+        w = float(band.mean())
+        stats = {key: stats.get(key, 0.0) + w * v for key, v in out[4].items()}
+        lights, normals, mask, sigma = out[1], out[2], out[3], out[5]["sigma"]
+    if return_truth:
+        return images, lights, normals, mask, stats, dict(regions=regions, diffuse=diffuse,
+                                                          sigma=sigma)
+    return images, lights, normals, mask, stats
+
+
 def render_scene(size: int, k: int, *, noise: float = 0.003, seed: int = 0,
                  roughness: float = 0.08, f0: float = 0.2, k_s: float = 1.0,
                  occluder_deg: float = 15.0, return_truth: bool = False):
@@ -245,7 +283,7 @@ def main(argv=None):
     ap.add_argument("--lights", type=int, default=50, help="number of lights (default 50)")
     ap.add_argument("--noise", type=float, default=0.003, help="noise std / max I_max")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--scene", choices=sorted(SCENES), default="narrow",
+    ap.add_argument("--scene", choices=sorted([*SCENES, "mixed"]), default="narrow",
                     help="specular preset (SCENES): narrow (the issue's m = 0.08) or broad")
     ap.add_argument("--methods", nargs="*", default=None,
                     help=f"rows to run (default all): {', '.join([*BASELINES, *JAXPS_METHODS])}, "
@@ -263,13 +301,20 @@ def main(argv=None):
         ap.error(f"unknown method(s) {unknown}")
 
     t0 = time.perf_counter()
-    preset = SCENES[args.scene]
-    images, lights, normals, mask, stats, truth = render_scene(
-        args.size, args.lights, noise=args.noise, seed=args.seed, return_truth=True, **preset)
+    if args.scene == "mixed":
+        images, lights, normals, mask, stats, truth = render_mixed(
+            args.size, args.lights, noise=args.noise, seed=args.seed, return_truth=True)
+        desc = "three Cook-Torrance materials in bands (MIXED)"
+    else:
+        preset = SCENES[args.scene]
+        images, lights, normals, mask, stats, truth = render_scene(
+            args.size, args.lights, noise=args.noise, seed=args.seed, return_truth=True,
+            **preset)
+        desc = (f"Cook-Torrance m = {preset['roughness']:g}, F0 = {preset['f0']:g}, "
+                f"k_s = {preset['k_s']:g}")
     npx = int(mask.sum())
     print(f"stress scene ({args.scene}): bumpy sphere {args.size}², {npx} pixels, "
-          f"{args.lights} lights at zenith 15-47°, Cook-Torrance m = {preset['roughness']:g}, "
-          f"F0 = {preset['f0']:g}, k_s = {preset['k_s']:g}, 16-bit, noise "
+          f"{args.lights} lights at zenith 15-47°, {desc}, 16-bit, noise "
           f"{100 * args.noise:g} % (rendered in {time.perf_counter() - t0:.1f} s)")
     print("observations of lit (n·l > 0) pixels: " + ", ".join(
         f"{k} {100 * v:.1f} %" for k, v in stats.items()))
@@ -308,7 +353,16 @@ def main(argv=None):
         rows.append(("bound: oracle-inlier Lambertian LS", angular_errors(est, gt), 0.0, None,
                      "numpy; the observations within 3σ of the diffuse part"))
         t = time.perf_counter()
-        n, note = _solve_with(lambda: truth["rmap"], robust=True)(images, lights, mask, kwargs)
+        if "regions" in truth:  # each band with its own map
+            n = np.zeros(mask.shape + (3,))
+            for band, rmap in truth["regions"]:
+                nb, note = _solve_with(lambda r=rmap: r, robust=True)(images, lights,
+                                                                       mask & band, kwargs)
+                n = np.where(band[..., None], nb, n)
+            note = "each band solved with its own map"
+        else:
+            n, note = _solve_with(lambda: truth["rmap"], robust=True)(images, lights, mask,
+                                                                       kwargs)
         rows.append(("bound: generating Cook-Torrance map, robust", angular_errors(n[mask], gt),
                      time.perf_counter() - t, None, note))
 
