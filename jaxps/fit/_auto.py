@@ -18,10 +18,11 @@ benchmarks):
    real object: where the surface is matte, or shiny with a lobe the map does not have,
    the diffuse part with outlier rejection explains the pixel better. If it does so clearly
    (by more than `jaxps.solver._choose.CHOICE_MARGIN` outliers) at `MIXED_FRACTION` of the
-   subsample or more, steps 2–3 run again on the other pixels, and the result names the
+   subsample or more, steps 2–3 run again on the other pixels (if at least
+   `MIN_REFIT_PIXELS` and a tenth of the subsample are left), and the result names the
    diffuse part in ``alternatives``: solve with ``jaxps.solve_models(images, lights,
    (am.rmap, *am.alternatives))`` (what ``jaxps solve --map auto`` does). Measured on a
-   two-material scene (module docs of `jaxps.solver._choose`): 0.86° → 0.14° mean error;
+   three-material scene (module docs of `jaxps.solver._choose`): 0.86° → 0.13° mean error;
    on the single-material stress scenes the diffuse part wins clearly at ≤ 0.1 % of the
    pixels, and nothing changes.
 
@@ -65,6 +66,8 @@ AUTO_FTOL = 1e-3
 #: pixels clearly better for ``auto_map`` to refit on the others (module docs, step 4).
 #: Measured: 35 % on a two-material scene, at most 0.1 % on single-material ones.
 MIXED_FRACTION = 0.05
+#: The refit of step 4 needs this many pixels of the subsample (and a tenth of it) left.
+MIN_REFIT_PIXELS = 50
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,9 +183,12 @@ def auto_map(
     mixed, fraction = False, 0.0
     if materials:
         wins, fraction = _diffuse_wins(sub, lights, comparison, kwargs)
-        if fraction >= MIXED_FRACTION:  # refit on the pixels the map explains (step 4)
+        mixed = fraction >= MIXED_FRACTION
+        # Refitted on the pixels the map explains (step 4), unless too few are left for a
+        # fit (a surface matte nearly everywhere: the first fit is kept, the diffuse part
+        # offered).
+        if mixed and np.sum(~wins) >= max(MIN_REFIT_PIXELS, 0.1 * wins.size):
             comparison = compare_models(sub, lights, maps, mask=~wins, **kwargs)
-            mixed = True
     comparison = dataclasses.replace(comparison, fits={
         name: as_family_fit(res) if name in shared else res
         for name, res in comparison.fits.items()})
@@ -198,7 +204,7 @@ def _diffuse_wins(sub, lights, comparison: ModelComparison, kwargs):
     """``(wins, fraction)``: ``(N,)`` bool, the subsample's pixels that the chosen fit's
     diffuse part explains clearly better (`jaxps.solve_models` with the map and its diffuse
     part, solved as the fit's inner solves are: the same compiled solver), and their
-    fraction of the solved pixels. None for a map without a diffuse part."""
+    fraction of the solved pixels (none, 0 for a map without a diffuse part)."""
     from ..solver import solve_models
 
     fit = comparison.fits[comparison.rows[0]["name"]]

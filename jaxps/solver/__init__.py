@@ -13,11 +13,11 @@ sources read by row bands and output sinks: images larger than memory), ``_resul
 ``_backends`` (optimistix / jaxopt); XLA:CPU workarounds live in ``jaxps._xla``.
 """
 
+from ._choose import solve_models as solve_models
 from ._dispatch import enable_compilation_cache as enable_compilation_cache
 from ._lambertian import LambertianResult as LambertianResult
 from ._lambertian import lambertian_ls as lambertian_ls
 from ._result import SolveResult as SolveResult
-from ._choose import solve_models as solve_models
 from ._solve import solve as solve
 from ._status import Status as Status
 from ._status import status_counts as status_counts

@@ -19,12 +19,13 @@ map cannot explain (a highlight under a matte map, a cast shadow under any) cost
 
 A pixel keeps the first map's solution unless a later one scores lower by more than
 ``margin`` outliers (default `CHOICE_MARGIN`) and is ``ok`` (or the kept one is not):
-the list is in order of preference. Measured on a two-material 96-light scene (256²;
+the list is in order of preference. Measured on a three-material 96-light scene (256²;
 Cook–Torrance m = 0.08 on 45 % of the sphere, m = 0.3 on 45 %, a matte band between,
-16-bit, cast shadows; ``benchmarks`` renderer): ``jaxps solve --map auto`` mean error 0.86°
-with the one fitted map, 0.14° with the fitted map and its diffuse part chosen per pixel and
-the map refitted where it wins (`jaxps.fit.auto_map`), against L1-IRLS 0.67° and trimmed
-LS 0.58°; on single-material scenes the diffuse part wins clearly at ≤ 0.1 % of the pixels.
+16-bit, cast shadows; the renderer of ``benchmarks/bench_robust.py``): ``jaxps solve --map
+auto`` mean error 0.86° with the one fitted map, 0.13° with the fitted map and its diffuse
+part chosen per pixel and the map refitted where it wins (`jaxps.fit.auto_map`), against
+L1-IRLS 0.67° and trimmed LS 0.58°; on single-material scenes the diffuse part wins clearly
+at ≤ 0.1 % of the pixels.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import row_reduce
 from ..reflectance import AbstractReflectanceMap
 from ._observations import SHADOW_FRACTION, auto_saturation, image_peak
 from ._result import SolveResult
@@ -54,9 +56,12 @@ _SCORE_CHUNK = 16384
 
 
 @eqx.filter_jit
-def _score_chunk(rmap, lights, images, normals, imax, usable, dark, tau, views):
+def _score_chunk(rmap, lights, images, normals, imax, usable, dark, sigma, views):
     """Consensus scores ``(n,)`` of one chunk: ``images, usable, dark (K, n)``, ``normals
-    (n, 3)``, ``imax, tau (n,)``, ``views (3, n)`` or ``None``."""
+    (n, 3)``, ``imax, sigma (n,)``, ``views (3, n)`` or ``None``."""
+    peak = row_reduce(jnp.where(usable, images, 0.0), jnp.maximum, 0.0)
+    tau = CHOICE_SIGMAS * jnp.maximum(sigma, CHOICE_FLOOR * peak)
+    tau = jnp.where(tau > 0, tau, 1.0)
     r = rmap.shading(lights, normals.T, (), views)[0]
     e = imax[None, :] * r - images
     u = jnp.where(usable, jnp.abs(e), jnp.where(dark, jnp.maximum(e, 0.0), 0.0))
@@ -75,10 +80,7 @@ def consensus_scores(images, lights, rmap, result: SolveResult, *, usable, dark,
     dtype = images.dtype if np.issubdtype(images.dtype, np.floating) else np.float32
     normals = np.asarray(result.normals, dtype).reshape(n, 3)
     imax = np.asarray(result.imax, dtype).reshape(n)
-    peak = np.max(np.where(usable, images, 0.0), axis=0, initial=0.0)
-    tau = CHOICE_SIGMAS * np.maximum(np.broadcast_to(np.asarray(sigma, np.float64), (n,)),
-                                     CHOICE_FLOOR * peak)
-    tau = np.where(tau > 0, tau, 1.0).astype(dtype)
+    sigma = np.broadcast_to(np.asarray(sigma, dtype), (n,))
     lights = jnp.asarray(lights, dtype)
     size = min(_SCORE_CHUNK, max(n, 1))
     out = np.empty(n, np.float64)
@@ -97,43 +99,45 @@ def consensus_scores(images, lights, rmap, result: SolveResult, *, usable, dark,
         v = None if views is None else jnp.asarray(part(views, 0).T, dtype)
         s = _score_chunk(rmap, lights, jnp.asarray(part(images), dtype), jnp.asarray(
             part(normals, 0)), jnp.asarray(part(imax)), jnp.asarray(part(usable)),
-            jnp.asarray(part(dark)), jnp.asarray(part(tau)), v)
+            jnp.asarray(part(dark)), jnp.asarray(part(sigma)), v)
         out[lo:hi] = np.asarray(s)[: hi - lo]
     solved = np.linalg.norm(normals, axis=-1) > 0
     return np.where(solved, out, np.inf)
 
 
 def _levels(images, shadow_threshold, saturation, k):
-    """``(usable, dark)``, each ``(K, N)`` bool, by the solver's rule
+    """``(usable, dark, threshold, level)``: ``(K, N)`` bool each, by the solver's rule
     (`jaxps.solver._observations`): valid, above the shadow threshold (default
     `SHADOW_FRACTION` of the peak) and not saturated (a level, ``"auto"``: the plateau rule,
-    or a bool array of the images' shape); dark: valid and at or below the threshold."""
+    or a bool array of the images' shape); dark: valid and at or below the threshold; the
+    threshold and the saturation level (``inf`` for none or a bool array)."""
     peak, n_peak, n_valid = image_peak(images)
     thr = SHADOW_FRACTION * peak if shadow_threshold is None else float(shadow_threshold)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(images) & (images >= 0)
-    sat = np.zeros(images.shape, bool)
+    sat, level = np.zeros(images.shape, bool), np.inf
     if isinstance(saturation, str):
         level = auto_saturation(peak, n_peak, n_valid, k)
         if np.isfinite(level):
             sat = images >= level
     elif saturation is not None and np.ndim(saturation) == 0:
-        sat = images >= float(saturation)
+        level = float(saturation)
+        sat = images >= level
     elif saturation is not None:
         sat = np.asarray(saturation, bool).reshape(images.shape)
     with np.errstate(invalid="ignore"):
         usable = valid & (images > thr) & ~sat
         dark = valid & (images <= thr)
-    return usable, dark
+    return usable, dark, thr, level
 
 
-def _noise(images, shape, mask, usable, results, noise_std):
+def _noise(images, shape, mask, threshold, level, results, noise_std):
     """The noise scale $\\hat\\sigma$ of the module docs (images' units)."""
     if noise_std is not None:
         return float(noise_std)
     from ._noise import image_noise
 
-    sigma = image_noise(np.where(usable, images, 0.0), shape, mask)
+    sigma = image_noise(images, shape, mask, threshold, level)
     for res in results:
         ok = np.asarray(res.ok).reshape(-1)
         if ok.any():
@@ -212,10 +216,10 @@ def solve_models(
     flat = arr.reshape(k, -1)
     if not np.issubdtype(flat.dtype, np.floating):
         flat = flat.astype(np.float32)
-    usable, dark = _levels(flat, solve_kwargs.get("shadow_threshold"),
-                           solve_kwargs.get("saturation", "auto"), k)
+    usable, dark, thr, level = _levels(flat, solve_kwargs.get("shadow_threshold"),
+                                       solve_kwargs.get("saturation", "auto"), k)
     mask = solve_kwargs.get("mask")
-    sigma = _noise(flat, shape, mask, usable, results, solve_kwargs.get("noise_std"))
+    sigma = _noise(flat, shape, mask, thr, level, results, solve_kwargs.get("noise_std"))
     views = solve_kwargs.get("views")
     camera = solve_kwargs.get("camera")
     if views is None and camera is not None and getattr(camera, "is_perspective", False):
