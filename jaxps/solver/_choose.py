@@ -66,7 +66,7 @@ def _score_chunk(rmap, lights, images, normals, imax, usable, dark, sigma, views
     e = imax[None, :] * r - images
     u = jnp.where(usable, jnp.abs(e), jnp.where(dark, jnp.maximum(e, 0.0), 0.0))
     u = u / tau[None, :]
-    return jnp.sum(jnp.minimum(u * u, 1.0), axis=0)
+    return row_reduce(jnp.minimum(u * u, 1.0), jnp.add, 0.0)
 
 
 def consensus_scores(images, lights, rmap, result: SolveResult, *, usable, dark, sigma,
@@ -192,10 +192,15 @@ def solve_models(
                         "maps, e.g. (fit.rmap, *fit.alternatives)")
     if not (np.isfinite(margin) and margin >= 0):
         raise ValueError(f"solve_models: margin must be a finite number ≥ 0, got {margin!r}")
+    from ._stream import AbstractPixelSource
+
     for key in ("sink", "distributed"):
         if solve_kwargs.get(key):
             raise ValueError(f"solve_models: {key}= is not supported (each map's solution is "
                              "scored over the whole image in memory); use jaxps.solve")
+    if isinstance(images, AbstractPixelSource):
+        raise ValueError("solve_models: the images must be an array in memory, not a pixel "
+                         "source (each map's solution is scored over the whole image)")
     from ._solve import solve
 
     progress = solve_kwargs.pop("progress", None)
