@@ -39,7 +39,8 @@ import numpy as np
 
 from .._xla import row_reduce
 from ..reflectance import AbstractReflectanceMap
-from ._observations import SHADOW_FRACTION, auto_saturation, image_peak
+from ._dispatch import image_levels
+from ._observations import mark_saturated, usable
 from ._result import SolveResult
 
 __all__ = ["solve_models", "consensus_scores", "CHOICE_MARGIN", "CHOICE_SIGMAS"]
@@ -56,32 +57,39 @@ _SCORE_CHUNK = 16384
 
 
 @eqx.filter_jit
-def _score_chunk(rmap, lights, images, normals, imax, usable, dark, sigma, views):
-    """Consensus scores ``(n,)`` of one chunk: ``images, usable, dark (K, n)``, ``normals
-    (n, 3)``, ``imax, sigma (n,)``, ``views (3, n)`` or ``None``."""
-    peak = row_reduce(jnp.where(usable, images, 0.0), jnp.maximum, 0.0)
+def _score_chunk(rmap, lights, images, normals, imax, sigma, threshold, level, views):
+    """Consensus scores ``(n,)`` of one chunk: ``images (K, n)``, ``normals (n, 3)``,
+    ``imax, sigma (n,)``, the shadow ``threshold`` and saturation ``level`` (scalars: the
+    solver's usable-observation rule, `jaxps.solver._observations.usable`), ``views (3, n)``
+    or ``None``."""
+    valid, clean, ok = usable(images, threshold, level)
+    dark = valid & (clean <= threshold)
+    peak = row_reduce(jnp.where(ok, clean, 0.0), jnp.maximum, 0.0)
     tau = CHOICE_SIGMAS * jnp.maximum(sigma, CHOICE_FLOOR * peak)
     tau = jnp.where(tau > 0, tau, 1.0)
     r = rmap.shading(lights, normals.T, (), views)[0]
-    e = imax[None, :] * r - images
-    u = jnp.where(usable, jnp.abs(e), jnp.where(dark, jnp.maximum(e, 0.0), 0.0))
+    e = imax[None, :] * r - clean
+    u = jnp.where(ok, jnp.abs(e), jnp.where(dark, jnp.maximum(e, 0.0), 0.0))
     u = u / tau[None, :]
     return row_reduce(jnp.minimum(u * u, 1.0), jnp.add, 0.0)
 
 
-def consensus_scores(images, lights, rmap, result: SolveResult, *, usable, dark, sigma,
+def consensus_scores(images, lights, rmap, result: SolveResult, *, threshold, level, sigma,
                      views=None) -> np.ndarray:
     r"""The consensus score $S$ (module docs) of the solution ``result`` of ``rmap`` at every
-    pixel, ``(N,)`` float64 (``inf`` where nothing was solved). ``images, usable, dark``:
-    ``(K, N)`` (values, the usable observations, the shadowed ones); ``sigma``: the noise
-    scale, a float or ``(N,)``; ``views``: ``(N, 3)`` unit view vectors or ``None``."""
+    pixel, ``(N,)`` float64 (``inf`` where nothing was solved). ``images (K, N)``;
+    ``threshold``, ``level``: the shadow threshold and the saturation level (``inf``: none;
+    flagged observations marked above it, `jaxps.solver._observations.mark_saturated`);
+    ``sigma``: the noise scale, a float or ``(N,)``; ``views``: ``(N, 3)`` unit view vectors
+    or ``None``. In compiled chunks of `_SCORE_CHUNK` pixels."""
     images = np.asarray(images)
     k, n = images.shape
-    dtype = images.dtype if np.issubdtype(images.dtype, np.floating) else np.float32
+    dtype = images.dtype
     normals = np.asarray(result.normals, dtype).reshape(n, 3)
     imax = np.asarray(result.imax, dtype).reshape(n)
     sigma = np.broadcast_to(np.asarray(sigma, dtype), (n,))
     lights = jnp.asarray(lights, dtype)
+    threshold, level = jnp.asarray(threshold, dtype), jnp.asarray(level, dtype)
     size = min(_SCORE_CHUNK, max(n, 1))
     out = np.empty(n, np.float64)
     for lo in range(0, n, size):
@@ -93,51 +101,23 @@ def consensus_scores(images, lights, rmap, result: SolveResult, *, usable, dark,
             if pad:  # the last chunk padded to the compiled size (padding scores dropped)
                 widths = [(0, 0)] * a.ndim
                 widths[axis if axis >= 0 else a.ndim + axis] = (0, pad)
-                a = np.pad(a, widths, constant_values=1 if a.dtype != bool else False)
-            return a
+                a = np.pad(a, widths, constant_values=1)
+            return jnp.asarray(a)
 
         v = None if views is None else jnp.asarray(part(views, 0).T, dtype)
-        s = _score_chunk(rmap, lights, jnp.asarray(part(images), dtype), jnp.asarray(
-            part(normals, 0)), jnp.asarray(part(imax)), jnp.asarray(part(usable)),
-            jnp.asarray(part(dark)), jnp.asarray(part(sigma)), v)
+        s = _score_chunk(rmap, lights, part(images), part(normals, 0), part(imax),
+                         part(sigma), threshold, level, v)
         out[lo:hi] = np.asarray(s)[: hi - lo]
     solved = np.linalg.norm(normals, axis=-1) > 0
     return np.where(solved, out, np.inf)
 
 
-def _levels(images, shadow_threshold, saturation, k):
-    """``(usable, dark, threshold, level)``: ``(K, N)`` bool each, by the solver's rule
-    (`jaxps.solver._observations`): valid, above the shadow threshold (default
-    `SHADOW_FRACTION` of the peak) and not saturated (a level, ``"auto"``: the plateau rule,
-    or a bool array of the images' shape); dark: valid and at or below the threshold; the
-    threshold and the saturation level (``inf`` for none or a bool array)."""
-    peak, n_peak, n_valid = image_peak(images)
-    thr = SHADOW_FRACTION * peak if shadow_threshold is None else float(shadow_threshold)
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(images) & (images >= 0)
-    sat, level = np.zeros(images.shape, bool), np.inf
-    if isinstance(saturation, str):
-        level = auto_saturation(peak, n_peak, n_valid, k)
-        if np.isfinite(level):
-            sat = images >= level
-    elif saturation is not None and np.ndim(saturation) == 0:
-        level = float(saturation)
-        sat = images >= level
-    elif saturation is not None:
-        sat = np.asarray(saturation, bool).reshape(images.shape)
-    with np.errstate(invalid="ignore"):
-        usable = valid & (images > thr) & ~sat
-        dark = valid & (images <= thr)
-    return usable, dark, thr, level
-
-
-def _noise(images, shape, mask, threshold, level, results, noise_std):
-    """The noise scale $\\hat\\sigma$ of the module docs (images' units)."""
+def _noise(noise_image, results, noise_std):
+    """The noise scale $\\hat\\sigma$ of the module docs (images' units), from the image
+    estimate ``noise_image`` (`jaxps.solver._dispatch.image_levels`) and the results."""
     if noise_std is not None:
         return float(noise_std)
-    from ._noise import image_noise
-
-    sigma = image_noise(images, shape, mask, threshold, level)
+    sigma = float(noise_image)
     for res in results:
         ok = np.asarray(res.ok).reshape(-1)
         if ok.any():
@@ -219,18 +199,27 @@ def solve_models(
     arr = np.asarray(images)
     k = arr.shape[0]
     flat = arr.reshape(k, -1)
-    if not np.issubdtype(flat.dtype, np.floating):
-        flat = flat.astype(np.float32)
-    usable, dark, thr, level = _levels(flat, solve_kwargs.get("shadow_threshold"),
-                                       solve_kwargs.get("saturation", "auto"), k)
+    dtype = first.normals.dtype
+    if flat.dtype != dtype:
+        flat = flat.astype(dtype)
+    # The levels the solves used (`jaxps.solver._dispatch.image_levels`, after the flagged
+    # saturated observations are marked as `solve` marks them).
+    thr, sat = solve_kwargs.get("shadow_threshold"), solve_kwargs.get("saturation", "auto")
+    if sat is not None and not isinstance(sat, str) and np.ndim(sat) > 0:
+        flat, thr, sat = mark_saturated(flat, np.asarray(sat, bool).reshape(flat.shape), thr,
+                                        dtype)
     mask = solve_kwargs.get("mask")
-    sigma = _noise(flat, shape, mask, thr, level, results, solve_kwargs.get("noise_std"))
+    noise_std = solve_kwargs.get("noise_std")
+    thr, level, noise_image = image_levels(
+        flat, shape, None if mask is None else np.asarray(mask, bool).reshape(-1), thr, sat,
+        noise_std, dtype)
+    sigma = _noise(noise_image, results, noise_std)
     views = solve_kwargs.get("views")
     camera = solve_kwargs.get("camera")
     if views is None and camera is not None and getattr(camera, "is_perspective", False):
         views = np.asarray(camera.view_vectors(shape, np.float32))
     views = None if views is None else np.asarray(views).reshape(-1, 3)
-    scores = [consensus_scores(flat, lights, m, r, usable=usable, dark=dark, sigma=sigma,
+    scores = [consensus_scores(flat, lights, m, r, threshold=thr, level=level, sigma=sigma,
                                views=views) for m, r in zip(maps, results)]
     choice = np.zeros(flat.shape[1], np.int8)
     best = scores[0].copy()

@@ -197,12 +197,13 @@ def _pixel_sharding(devices, distributed):
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("px")), len(devs)
 
 
-def image_levels(images, shape, mask, threshold, saturation, opts, dtype):
+def image_levels(images, shape, mask, threshold, saturation, noise_std, dtype):
     """The image-level values every chunk shares, from the whole image: ``(threshold,
     saturation, noise)`` as device scalars (the shadow threshold, ``SHADOW_FRACTION`` of the
     peak when ``None``; the saturation level, ``"auto"``: the plateau rule; the Immerkær noise
-    estimate, ``inf`` when ``noise_std`` is given). ``images``: a ``(K, N)`` NumPy array or an
-    `AbstractPixelSource` (read band by band: the same values, `jaxps.solver._stream`)."""
+    estimate, ``inf`` when ``noise_std`` is given, i.e. not ``None``). ``images``: a
+    ``(K, N)`` NumPy array or an `AbstractPixelSource` (read band by band: the same values,
+    `jaxps.solver._stream`)."""
     source = isinstance(images, AbstractPixelSource)
     k = images.shape[0]
     if threshold is None or isinstance(saturation, str):
@@ -212,7 +213,7 @@ def image_levels(images, shape, mask, threshold, saturation, opts, dtype):
         if isinstance(saturation, str):  # "auto"
             saturation = auto_saturation(peak, n_peak, n_valid, k)
     sat_level = np.inf if saturation is None else saturation
-    if opts.noise_std is not None:
+    if noise_std is not None:
         noise = np.inf
     elif source and len(shape) == 2 and min(shape) >= 3:
         rows = noise_rows(shape[0])
@@ -245,7 +246,8 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
     ``sink`` each chunk's outputs go to it (host arrays) and nothing is returned."""
     k = images.shape[0]
     npx = int(np.prod(shape))
-    thr, sat, noise = image_levels(images, shape, mask, threshold, saturation, opts, dtype)
+    thr, sat, noise = image_levels(images, shape, mask, threshold, saturation, opts.noise_std,
+                                   dtype)
     idx = None if mask is None else np.flatnonzero(mask)
     n_solve = npx if idx is None else idx.size
     sharding, n_dev = _pixel_sharding(devices, distributed)
