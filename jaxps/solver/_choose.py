@@ -39,6 +39,7 @@ import numpy as np
 
 from .._xla import row_reduce
 from ..reflectance import AbstractReflectanceMap
+from . import _validate as valid
 from ._dispatch import image_levels
 from ._observations import mark_saturated, usable
 from ._result import SolveResult
@@ -214,11 +215,8 @@ def solve_models(
         flat, shape, None if mask is None else np.asarray(mask, bool).reshape(-1), thr, sat,
         noise_std, dtype)
     sigma = _noise(noise_image, results, noise_std)
-    views = solve_kwargs.get("views")
-    camera = solve_kwargs.get("camera")
-    if views is None and camera is not None and getattr(camera, "is_perspective", False):
-        views = np.asarray(camera.view_vectors(shape, np.float32))
-    views = None if views is None else np.asarray(views).reshape(-1, 3)
+    views = valid.views(solve_kwargs.get("camera"), shape, dtype, solve_kwargs.get("views"))
+    views = None if views is None else np.asarray(views)  # (N, 3), as the solves saw them
     scores = [consensus_scores(flat, lights, m, r, threshold=thr, level=level, sigma=sigma,
                                views=views) for m, r in zip(maps, results)]
     choice = np.zeros(flat.shape[1], np.int8)
