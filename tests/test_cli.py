@@ -420,6 +420,37 @@ def test_map_auto(tmp_path, capsys):
     assert stats["median"] < 1.0
 
 
+@pytest.mark.slow  # the joint fits compile for ~1 min on two shared cores
+def test_map_auto_solves_a_surface_of_two_materials_per_pixel(tmp_path, capsys):
+    """Shiny on the left half, matte on the right: ``--map auto`` offers the fitted map's
+    diffuse part, solves every pixel with the map that explains it, and records the split
+    in ``summary.json``."""
+    import json
+
+    s = sphere(20)
+    lights = _lights12()
+    shiny = jaxps.reflectance.three_lobed(jaxps.reflectance.TorranceSparrowLobe(1.0, 3.0), 0.5)
+    left = np.arange(20)[None, :] * np.ones((20, 1)) < 10
+    images = np.where(
+        left[None], np.asarray(jaxps.render(s.normals, lights, shiny, 0.6, mask=s.mask)),
+        np.asarray(jaxps.render(s.normals, lights, shiny.diffuse_part(), 0.6, mask=s.mask)))
+    d = tmp_path / "two"
+    jio.write_diligent(d, images, lights, mask=np.asarray(s.mask),
+                       normals_gt=np.asarray(s.normals), bit_depth=16)
+    out = tmp_path / "out"
+    rc = cli.main(["solve", str(d), "--map", "auto", "--out", str(out), "-q",
+                   "--integrate", "none"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "materials: the map's diffuse part explains" in captured.out
+    frac = json.loads((out / "summary.json").read_text())["settings"]["materials"][
+        "pixel_fraction"]
+    assert 0.2 < frac[1] < 0.6 and sum(frac) == pytest.approx(1.0)
+    _, stats = jio.angular_error_stats(np.load(out / "normals.npy"), np.asarray(s.normals),
+                                       np.asarray(s.mask))
+    assert stats["mean"] < 0.3
+
+
 # ---------------------------------------------------------------------------------------------
 # uniqueness and demo
 
