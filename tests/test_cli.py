@@ -406,7 +406,15 @@ def test_map_auto(tmp_path, capsys):
     lights = _lights12()
     images = np.asarray(jaxps.render(s.normals, lights, jaxps.reflectance.tagare_eq12(), 0.6,
                                      mask=s.mask))
-    d = tmp_path / "small"
+    out, captured, stats = _solve_map_auto(tmp_path, s, lights, images, capsys)
+    assert "--map auto" in captured.out and "well posed" in captured.out
+    assert stats["median"] < 1.0
+
+
+def _solve_map_auto(tmp_path, s, lights, images, capsys):
+    """``jaxps solve --map auto`` on ``images`` of the sphere ``s`` written as a DiLiGenT
+    folder: ``(out, captured, error stats)``, the exit code checked."""
+    d = tmp_path / "data"
     jio.write_diligent(d, images, lights, mask=np.asarray(s.mask),
                        normals_gt=np.asarray(s.normals), bit_depth=16)
     out = tmp_path / "out"
@@ -414,10 +422,9 @@ def test_map_auto(tmp_path, capsys):
                    "--integrate", "none"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert "--map auto" in captured.out and "well posed" in captured.out
     _, stats = jio.angular_error_stats(np.load(out / "normals.npy"), np.asarray(s.normals),
                                        np.asarray(s.mask))
-    assert stats["median"] < 1.0
+    return out, captured, stats
 
 
 @pytest.mark.slow  # the joint fits compile for ~1 min on two shared cores
@@ -434,20 +441,11 @@ def test_map_auto_solves_a_surface_of_two_materials_per_pixel(tmp_path, capsys):
     images = np.where(
         left[None], np.asarray(jaxps.render(s.normals, lights, shiny, 0.6, mask=s.mask)),
         np.asarray(jaxps.render(s.normals, lights, shiny.diffuse_part(), 0.6, mask=s.mask)))
-    d = tmp_path / "two"
-    jio.write_diligent(d, images, lights, mask=np.asarray(s.mask),
-                       normals_gt=np.asarray(s.normals), bit_depth=16)
-    out = tmp_path / "out"
-    rc = cli.main(["solve", str(d), "--map", "auto", "--out", str(out), "-q",
-                   "--integrate", "none"])
-    captured = capsys.readouterr()
-    assert rc == 0, captured.err
+    out, captured, stats = _solve_map_auto(tmp_path, s, lights, images, capsys)
     assert "materials: the map's diffuse part explains" in captured.out
     frac = json.loads((out / "summary.json").read_text())["settings"]["materials"][
         "pixel_fraction"]
     assert 0.2 < frac[1] < 0.6 and sum(frac) == pytest.approx(1.0)
-    _, stats = jio.angular_error_stats(np.load(out / "normals.npy"), np.asarray(s.normals),
-                                       np.asarray(s.mask))
     assert stats["mean"] < 0.3
 
 
