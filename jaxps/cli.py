@@ -585,7 +585,6 @@ def _cmd_solve(args, job: bool = False) -> int:
             if alternatives:
                 from .solver import solve_models
 
-                kw.pop("distributed")
                 res = solve_models(grey, lights, (rmap, *alternatives), progress=bar,
                                    **sat_kw, **kw)
             else:

@@ -47,6 +47,7 @@ import numpy as np
 from jaxtyping import ArrayLike
 
 from ._family import as_family_fit, shared_family_map
+from ._joint import fit_chunk_size
 from ._select import ModelComparison, compare_models
 
 __all__ = ["auto_map", "AutoMap", "AUTO_FAMILIES", "AUTO_FTOL", "sample_pixels"]
@@ -213,8 +214,9 @@ def _diffuse_wins(sub, lights, comparison: ModelComparison, kwargs):
     if diffuse is None:
         return np.zeros(n, bool), 0.0
     kw = {"robust": kwargs.get("robust", False),
-          "multistart": kwargs.get("inner_multistart", True),
-          "chunk_size": 1 << (max(n, 1) - 1).bit_length() if n < 65536 else 16384}
+          "multistart": kwargs.get("inner_multistart", True)}
+    if fit_chunk_size(n) is not None:  # the chunk of the fit's own inner solves
+        kw["chunk_size"] = fit_chunk_size(n)
     for key in ("imax", "views", "shadow_threshold"):
         if kwargs.get(key) is not None:
             kw[key] = kwargs[key]

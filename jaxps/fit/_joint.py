@@ -201,6 +201,14 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
     return evaluate
 
 
+def fit_chunk_size(n_pixels: int) -> int | None:
+    """The ``chunk_size`` of a fit's inner solves on ``n_pixels`` pixels: one chunk of their
+    own size (a power of two; the solver's default buckets start at 16 384 pixels, 32x the
+    work of a 500-pixel subsample), or ``None`` (the default) from 65 536 pixels on."""
+    n = max(int(n_pixels), 1)
+    return 1 << (n - 1).bit_length() if n < 65536 else None
+
+
 def _default_starts(u0, n_starts):
     starts = [np.asarray(u0, float)]
     for k in range(1, n_starts):
@@ -288,11 +296,9 @@ def joint(
         gauge = gauge or f"per-pixel I_max (eq. 16); user-fixed: {fixed}"
     packer = Packer(tree0, fixed=fixed_list, transforms=transforms)
     solve_kw = {"multistart": bool(inner_multistart), "robust": bool(robust)}
-    # The fit's pixels in one chunk of their own size (a power of two): the solver's default
-    # buckets start at 16 384 pixels, 32x the work of a 500-pixel subsample.
-    n_fit = max(int(jnp.sum(m)), 1)
-    if n_fit < 65536:
-        solve_kw["chunk_size"] = 1 << (n_fit - 1).bit_length()
+    n_fit = fit_chunk_size(int(jnp.sum(m)))
+    if n_fit is not None:
+        solve_kw["chunk_size"] = n_fit
     if solve_max_steps is not None:
         solve_kw["max_steps"] = int(solve_max_steps)
     views_flat = None

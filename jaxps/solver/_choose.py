@@ -40,19 +40,16 @@ import numpy as np
 from .._xla import row_reduce
 from ..reflectance import AbstractReflectanceMap
 from . import _validate as valid
+from ._consensus import CONSENSUS_FLOOR, CONSENSUS_SIGMAS
 from ._dispatch import image_levels
 from ._observations import mark_saturated, usable
 from ._result import SolveResult
 
-__all__ = ["solve_models", "consensus_scores", "CHOICE_MARGIN", "CHOICE_SIGMAS"]
+__all__ = ["solve_models", "consensus_scores", "CHOICE_MARGIN"]
 
 #: A later map replaces an earlier one's solution only if its consensus score is lower by more
 #: than this many outliers (module docs).
 CHOICE_MARGIN = 1.0
-#: The truncation of the consensus score: this many noise standard deviations.
-CHOICE_SIGMAS = 3.0
-#: The floor of the per-pixel noise scale, relative to the pixel's brightest usable value.
-CHOICE_FLOOR = 1e-3
 #: Pixels per compiled scoring call (one compilation for any image size).
 _SCORE_CHUNK = 16384
 
@@ -66,7 +63,8 @@ def _score_chunk(rmap, lights, images, normals, imax, sigma, threshold, level, v
     valid, clean, ok = usable(images, threshold, level)
     dark = valid & (clean <= threshold)
     peak = row_reduce(jnp.where(ok, clean, 0.0), jnp.maximum, 0.0)
-    tau = CHOICE_SIGMAS * jnp.maximum(sigma, CHOICE_FLOOR * peak)
+    # The truncation and the noise floor of the safeguard's consensus (jaxps.solver._consensus).
+    tau = CONSENSUS_SIGMAS * jnp.maximum(sigma, CONSENSUS_FLOOR * peak)
     tau = jnp.where(tau > 0, tau, 1.0)
     r = rmap.shading(lights, normals.T, (), views)[0]
     e = imax[None, :] * r - clean
