@@ -346,6 +346,39 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
     return res.rmap, res.fit
 
 
+def _auto_map_channels(images, lights, mask, imax, out_stream, robust=True, views=None,
+                       saturation=None, with_alternatives=False):
+    """``--map auto --per-channel``: `jaxps.fit.auto_map_channels` (the grey fit's family
+    and material check, then every channel refitted from the grey map):
+    ``(maps, grey fit, channel fits, alternatives per channel)``."""
+    from .fit import auto_map_channels
+
+    try:
+        cm = auto_map_channels(images, lights, mask=mask, imax=imax, robust=robust,
+                               views=views, saturation=saturation,
+                               materials=with_alternatives)
+    except ValueError as e:
+        from .io import DataError
+
+        raise DataError(None, f"--map auto: {e}", "check the mask and the images") from None
+    am = cm.grey
+    print(f"--map auto --per-channel: {'robust ' if robust else ''}joint fits on "
+          f"{am.pixels.size} pixels of the grey images ({am.seconds:.1f} s); chosen by BIC: "
+          f"{am.name}", file=out_stream)
+    print(str(am.comparison), file=out_stream)
+    print(str(am.fit.report), file=out_stream)
+    if am.alternatives:
+        print(f"materials: the map's diffuse part explains {100 * am.diffuse_fraction:.1f} % "
+              "of the subsample clearly better: every channel's pixels are solved with its "
+              "map or that map's diffuse part, whichever explains more (jaxps.solve_models)",
+              file=out_stream)
+    print(f"every channel refitted from the grey map ({cm.seconds - am.seconds:.1f} s):",
+          file=out_stream)
+    for c, f in enumerate(cm.fits):
+        print(f"channel {c}: {f.report}", file=out_stream)
+    return list(cm.rmaps), am.fit, cm.fits, cm.alternatives
+
+
 def _map_text(rmap) -> str:
     """The map with its parameter values, for ``summary.json`` (equinox's ``repr`` prints
     only the arrays' shapes: ``roughness=f32[]``)."""
@@ -368,7 +401,7 @@ class _ChannelsAsOne:
     def __init__(self, cs, weights_grey):
         import numpy as np
 
-        self.normals, self.status = cs.normals, cs.status
+        self.normals, self.status, self.channels = cs.normals, cs.status, cs.channels
         self.imax = np.tensordot(cs.imax, weights_grey, axes=([-1], [0]))
         self.n_used = sum(np.asarray(r.n_used) for r in cs.channels)
         self.n_inliers = sum(np.asarray(r.n_used if r.n_inliers is None else r.n_inliers)
@@ -381,9 +414,10 @@ class _ChannelsAsOne:
                         0.0)
 
 
-def _solve_per_channel(images, lights, maps, bar, kw):
-    """``--per-channel``: every channel with its own map, normals combined
-    (`jaxps.colour.solve_channels`); the progress bar counts the channels' pixels."""
+def _solve_per_channel(images, lights, maps, bar, kw, alternatives=None):
+    """``--per-channel``: every channel with its own map (and ``alternatives``, per
+    channel, to choose among per pixel), normals combined (`jaxps.colour.solve_channels`);
+    the progress bar counts the channels' pixels."""
     import numpy as np
 
     from .colour import solve_channels
@@ -396,7 +430,8 @@ def _solve_per_channel(images, lights, maps, bar, kw):
         if n >= total:
             done[0] += 1
 
-    cs = solve_channels(images, lights, maps, progress=progress, **kw)
+    cs = solve_channels(images, lights, maps, progress=progress, alternatives=alternatives,
+                        **kw)
     return _ChannelsAsOne(cs, np.full(c, 1.0 / c)), cs.imax
 
 
@@ -542,13 +577,14 @@ def _cmd_solve(args, job: bool = False) -> int:
         print("--per-channel: the images have one channel; solved as usual")
     fit = None
     views_img = camera.view_vectors((h, w), np.float32) if perspective else None
-    channel_maps = None
+    channel_maps = channel_alts = channel_fits = None
     if per_channel:
-        channel_maps = [rmap] * images.shape[-1] if rmap is not None else [
-            _auto_map(images[..., c], lights, mask, args.imax, sys.stdout, robust=robust,
-                      views=views_img,
-                      saturation=None if sat_colour is None else sat_colour[..., c])[0]
-            for c in range(images.shape[-1])]
+        if rmap is not None:
+            channel_maps = [rmap] * images.shape[-1]
+        else:  # the grey fit's family, every channel refitted from its map
+            channel_maps, fit, channel_fits, channel_alts = _auto_map_channels(
+                images, lights, mask, args.imax, sys.stdout, robust=robust, views=views_img,
+                saturation=sat_colour, with_alternatives=not job)
         rmap = channel_maps[0]
     alternatives = ()
     if rmap is None:  # --map auto on grey; the saturated observations dropped by the fit too
@@ -572,7 +608,8 @@ def _cmd_solve(args, job: bool = False) -> int:
         if per_channel:
             if sat_colour is not None:
                 kw["saturation"] = sat_colour
-            res, channel_albedo_pc = _solve_per_channel(images, lights, channel_maps, bar, kw)
+            res, channel_albedo_pc = _solve_per_channel(images, lights, channel_maps, bar, kw,
+                                                        channel_alts)
         else:
             sat_kw = {}
             if n_sat:  # marked in the grey stack itself (the command's own copy)
@@ -632,14 +669,27 @@ def _cmd_solve(args, job: bool = False) -> int:
         inliers = (int(used[inside].sum()), int(kept[inside].sum()))
         outliers = np.asarray(res.outlier_fraction())
     extra = None
+
+    def fractions(model, n_maps):
+        model = np.asarray(model)[solved]
+        return [float(np.mean(model == j)) if model.size else 0.0 for j in range(n_maps)]
+
     if alternatives:
-        model = np.asarray(res.model)[solved]
         extra = {"materials": {
             "maps": ["fitted map", *["diffuse part"] * len(alternatives)],
             "alternatives_repr": [_map_text(a) for a in alternatives],
-            "pixel_fraction": [float(np.mean(model == j)) if model.size else 0.0
-                               for j in range(1 + len(alternatives))],
+            "pixel_fraction": fractions(res.model, 1 + len(alternatives)),
         }}
+    if channel_fits is not None:  # --map auto --per-channel
+        extra = {"per_channel_fits": [str(f.report) for f in channel_fits]}
+        if any(channel_alts):
+            per = [fractions(r.model, 2) for r in res.channels]
+            extra["materials"] = {
+                "maps": ["fitted map", "diffuse part"],
+                "alternatives_repr": [_map_text(a[0]) for a in channel_alts],
+                "pixel_fraction": [float(np.mean(f)) for f in zip(*per)],
+                "pixel_fraction_per_channel": per,
+            }
     settings = _solve_settings(
         args, layout, rmap, robust, camera, perspective, lights, inliers=inliers, fit=fit,
         per_channel_maps=[_map_text(m) for m in channel_maps] if per_channel else None,
@@ -917,10 +967,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--grey", action="store_true",
                    help="convert colour images to grey (no per-channel albedo)")
     s.add_argument("--per-channel", action="store_true",
-                   help="colour: one reflectance map per channel (with --map auto: fitted per "
-                        "channel), each channel solved with its map and the normals combined "
-                        "by precision (jaxps.colour.solve_channels); the albedo is each "
-                        "channel's I_max. Default: solve the channel mean with one map")
+                   help="colour: one reflectance map per channel (with --map auto: the grey "
+                        "fit's map refitted to each channel), each channel solved with its "
+                        "map and the normals combined by precision "
+                        "(jaxps.colour.solve_channels); the albedo is each channel's I_max. "
+                        "Default: solve the channel mean with one map")
     s.add_argument("--robust", choices=["auto", "on", "off"], default="auto",
                    help="outlier-aware solving (cast shadows, highlights the map does not "
                         "explain): auto = on with --map auto, off with a named map")

@@ -4,7 +4,7 @@ The default colour recipe solves the normals on the channel-weighted grey images
 map and then fits a per-channel albedo ([`jaxps.io.channel_albedo`][]). That is exact when
 the channels differ by a scale only. A dielectric's highlight is white over a coloured
 diffuse part, so its lobes weigh differently in each channel: channel $c$ follows its own
-map $R_c$ (e.g. fitted per channel by [`jaxps.fit.auto_map`][]) and its own
+map $R_c$ (e.g. fitted per channel by [`jaxps.fit.auto_map_channels`][]) and its own
 $I_{\max,c}$, with the normal shared,
 
 $$I_{lc} = I_{\max,c}\,R_c(i_l, n),\qquad c = 1 \dots C .$$
@@ -31,7 +31,7 @@ from collections.abc import Sequence
 import numpy as np
 from jaxtyping import ArrayLike
 
-from .solver import SolveResult, Status, solve
+from .solver import SolveResult, Status, solve, solve_models
 
 __all__ = ["ChannelSolve", "solve_channels"]
 
@@ -75,6 +75,7 @@ def solve_channels(
     agree_sigmas: float = 4.0,
     agree_min_deg: float = 0.25,
     min_std_deg: float = 1e-4,
+    alternatives=None,
     **solve_kwargs,
 ) -> ChannelSolve:
     """Solve a colour stack with one map per channel and combine the normals (module docs).
@@ -90,6 +91,10 @@ def solve_channels(
       when their angle is at most ``max(agree_sigmas * std_c, agree_min_deg)`` degrees.
     - ``min_std_deg``: floor of a channel's standard deviation in the weights (degrees;
       noise-free channels would otherwise weigh infinitely).
+    - ``alternatives``: per channel, a tuple of more maps to choose among per pixel (that
+      channel solved by [`jaxps.solve_models`][] with ``(rmaps[c], *alternatives[c])``;
+      an empty tuple: `jaxps.solve`), e.g. ``ChannelMaps.alternatives`` of
+      [`jaxps.fit.auto_map_channels`][]; default none.
     - ``solve_kwargs``: passed to every [`jaxps.solve`][] call (``mask``, ``robust``,
       ``imax`` …); a ``saturation`` mask of the images' shape ``(K, *S, C)`` (e.g.
       ``Dataset.saturated`` of `jaxps.io.load_diligent`) gives each channel its own slice.
@@ -97,7 +102,7 @@ def solve_channels(
     **Returns:** a [`ChannelSolve`][jaxps.colour.ChannelSolve].
 
     **Raises:** ``ValueError`` for images that are not ``(K, *S, C)`` with ``C >= 1``, or a
-    number of maps that is not ``C``.
+    number of maps (or of ``alternatives``) that is not ``C``.
     """
     im = np.asarray(images)
     if im.ndim < 3:
@@ -112,11 +117,20 @@ def solve_channels(
                     ("min_std_deg", min_std_deg)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"solve_channels: {name} must be a positive number, got {v!r}")
+    alts = [()] * c if alternatives is None else [tuple(a) for a in alternatives]
+    if len(alts) != c:
+        raise ValueError(f"solve_channels: alternatives for {len(alts)} channels, the images "
+                         f"have {c}; give one tuple of maps per channel (or None)")
     sat = solve_kwargs.pop("saturation", "auto")
     own = not isinstance(sat, str | int | float | type(None)) and np.shape(sat) == im.shape
-    results = tuple(solve(im[..., j], lights, maps[j],
-                          saturation=np.asarray(sat)[..., j] if own else sat, **solve_kwargs)
-                    for j in range(c))
+
+    def one(j):
+        kw = dict(solve_kwargs, saturation=np.asarray(sat)[..., j] if own else sat)
+        if alts[j]:
+            return solve_models(im[..., j], lights, (maps[j], *alts[j]), **kw)
+        return solve(im[..., j], lights, maps[j], **kw)
+
+    results = tuple(one(j) for j in range(c))
 
     n = np.stack([np.asarray(r.normals, np.float64) for r in results])  # (C, *S, 3)
     ok = np.stack([np.asarray(r.ok) for r in results])  # (C, *S)

@@ -411,15 +411,16 @@ def test_map_auto(tmp_path, capsys):
     assert stats["median"] < 1.0
 
 
-def _solve_map_auto(tmp_path, s, lights, images, capsys):
-    """``jaxps solve --map auto`` on ``images`` of the sphere ``s`` written as a DiLiGenT
-    folder: ``(out, captured, error stats)``, the exit code checked."""
+def _solve_map_auto(tmp_path, s, lights, images, capsys, *more):
+    """``jaxps solve --map auto`` (and the options ``more``) on ``images`` of the sphere
+    ``s`` written as a DiLiGenT folder: ``(out, captured, error stats)``, the exit code
+    checked."""
     d = tmp_path / "data"
     jio.write_diligent(d, images, lights, mask=np.asarray(s.mask),
                        normals_gt=np.asarray(s.normals), bit_depth=16)
     out = tmp_path / "out"
     rc = cli.main(["solve", str(d), "--map", "auto", "--out", str(out), "-q",
-                   "--integrate", "none"])
+                   "--integrate", "none", *more])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     _, stats = jio.angular_error_stats(np.load(out / "normals.npy"), np.asarray(s.normals),
@@ -447,6 +448,28 @@ def test_map_auto_solves_a_surface_of_two_materials_per_pixel(tmp_path, capsys):
         "pixel_fraction"]
     assert 0.2 < frac[1] < 0.6 and sum(frac) == pytest.approx(1.0)
     assert stats["mean"] < 0.3
+
+
+@pytest.mark.slow  # the joint fits compile for ~1 min on two shared cores
+def test_map_auto_per_channel_refits_every_channel_from_the_grey_map(tmp_path, capsys):
+    """``--map auto --per-channel`` on a white highlight over a coloured diffuse part: the
+    family from the grey fit, each channel's map refitted from it (its ratio of diffuse
+    part to highlight recorded in ``summary.json``), the normals combined."""
+    import json
+
+    s = sphere(20)
+    lights = _lights12()
+    diffuse = (0.5, 0.35, 0.2)
+    images = np.stack([np.asarray(jaxps.render(
+        s.normals, lights, jaxps.reflectance.three_lobed(
+            jaxps.reflectance.TorranceSparrowLobe(1.0, 3.0), d), 0.6, mask=s.mask))
+        for d in diffuse], axis=-1)
+    out, captured, stats = _solve_map_auto(tmp_path, s, lights, images, capsys,
+                                           "--per-channel")
+    assert "every channel refitted from the grey map" in captured.out
+    settings = json.loads((out / "summary.json").read_text())["settings"]
+    assert len(settings["per_channel_fits"]) == 3 and len(settings["per_channel_maps"]) == 3
+    assert stats["mean"] < 0.1
 
 
 # ---------------------------------------------------------------------------------------------

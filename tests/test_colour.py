@@ -144,3 +144,57 @@ def test_bad_input(images, maps, match):
 def test_bad_option():
     with pytest.raises(ValueError, match="agree_sigmas must be a positive"):
         solve_channels(np.ones((3, 4, 3)), np.eye(3), rf.Lambertian(), agree_sigmas=0)
+
+
+def test_auto_map_channels_refits_every_channel_from_the_grey_map():
+    """A white Torrance–Sparrow highlight over a coloured diffuse part: the grey fit finds
+    the family, and every channel's fit, started from the grey map, recovers that channel's
+    diffuse-to-highlight ratio and the roughness, with no new compilation of the solver."""
+    from jaxps.solver import _core as core_module
+
+    lights = np.asarray(jaxps.lights.dome(12, max_zenith_deg=45))
+    s = jaxps.surfaces.sphere(20)
+    # (Weaker diffuse parts leave some of the 12-light normals non-unique under this sharp
+    # lobe: at 0.12 the inner solves miss some at the true map itself, and the fit stops at
+    # 0.13 from any start.)
+    diffuse = (0.5, 0.35, 0.2)
+    maps = [rf.three_lobed(rf.TorranceSparrowLobe(1.0, 3.0), d, 0.0) for d in diffuse]
+    images = np.stack([np.asarray(jaxps.render(s.normals, lights, m, imax=1.0, mask=s.mask))
+                       for m in maps], axis=-1)
+    traced = core_module.TRACE_COUNT
+    cm = jaxps.fit.auto_map_channels(images, lights, mask=s.mask, n_pixels=120)
+    # At most the grey fit's one trace of the solver (none if an earlier test compiled it):
+    # the channels' fits reuse it (as their own families' maps they would trace again).
+    assert core_module.TRACE_COUNT - traced <= 1
+    assert cm.grey.name == "torrance-sparrow" and cm.alternatives == ((), (), ())
+    for m, d in zip(cm.rmaps, diffuse):
+        assert type(m.lobes[0]) is rf.TorranceSparrowLobe
+        assert float(m.lobes[0].roughness) == pytest.approx(3.0, rel=0.02)
+        assert float(m.lobes[1].albedo) / float(m.lobes[0].albedo) == pytest.approx(d, rel=0.02)
+    res = solve_channels(images, lights, list(cm.rmaps), mask=s.mask, robust=True,
+                         alternatives=cm.alternatives)
+    ok = res.ok & s.mask
+    assert ok.sum() >= 0.95 * s.mask.sum()
+    assert np.max(_errors(res.normals, s.normals, ok)) < 0.05
+
+
+def test_solve_channels_chooses_among_a_channels_alternatives(colour_scene):
+    """``alternatives``: a channel solved with `jaxps.solve_models` (here a wrong first map
+    and the true one offered: the pixels the wrong map cannot explain take the true one)."""
+    s, lights, maps, images = colour_scene
+    wrong = rf.Lambertian()
+    res = solve_channels(images, lights, [wrong] * 3, mask=s.mask,
+                         alternatives=[(m,) for m in maps])
+    for r in res.channels:
+        assert np.mean(np.asarray(r.model)[s.mask & np.asarray(r.ok)] == 1) > 0.8
+    ok = res.ok & s.mask
+    assert ok.sum() >= 0.9 * s.mask.sum()
+    err = _errors(res.normals, s.normals, ok)
+    assert np.mean(err) < 0.02 and np.max(err) < 0.2  # (a few pixels keep the Lambertian: 0.11°)
+    alone = solve_channels(images, lights, [wrong] * 3, mask=s.mask)
+    assert np.mean(_errors(alone.normals, s.normals, s.mask)) > 10 * np.mean(
+        _errors(res.normals, s.normals, s.mask))
+    with pytest.raises(ValueError, match="alternatives for 2 channels"):
+        solve_channels(images, lights, maps, alternatives=[(), ()])
+    with pytest.raises(ValueError, match="channels last"):
+        jaxps.fit.auto_map_channels(images[:, 0, :, 0], lights)  # (K, N): no channels

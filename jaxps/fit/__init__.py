@@ -16,7 +16,8 @@ estimates of the parameters are needed." jaxps is differentiable, so this module
 - [`compare_models`][jaxps.fit.compare_models]: several maps fitted to the same data, one
   table of residuals, AIC/BIC and reconstruction errors;
 - [`auto_map`][jaxps.fit.auto_map]: the map of ``jaxps solve --map auto``, chosen among
-  several lobe families by BIC and fitted robustly on a subsample.
+  several lobe families by BIC and fitted robustly on a subsample, and
+  [`auto_map_channels`][jaxps.fit.auto_map_channels]: one such map per colour channel.
 
 Every fit returns a [`FitResult`][jaxps.fit.FitResult] with ``.rmap`` (a map like any other),
 ``.imax`` and ``.report`` (a [`FitReport`][jaxps.fit.FitReport]).
@@ -25,7 +26,9 @@ Every fit returns a [`FitResult`][jaxps.fit.FitResult] with ``.rmap`` (a map lik
 from ._auto import AUTO_FAMILIES as AUTO_FAMILIES
 from ._auto import AUTO_FTOL as AUTO_FTOL
 from ._auto import AutoMap as AutoMap
+from ._auto import ChannelMaps as ChannelMaps
 from ._auto import auto_map as auto_map
+from ._auto import auto_map_channels as auto_map_channels
 from ._calibrate import calibrate as calibrate
 from ._calibrate import calibration_loss as calibration_loss
 from ._joint import bilevel_loss as bilevel_loss

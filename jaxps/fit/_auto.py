@@ -50,7 +50,8 @@ from ._family import as_family_fit, shared_family_map
 from ._joint import fit_chunk_size
 from ._select import ModelComparison, compare_models
 
-__all__ = ["auto_map", "AutoMap", "AUTO_FAMILIES", "AUTO_FTOL", "sample_pixels"]
+__all__ = ["auto_map", "AutoMap", "auto_map_channels", "ChannelMaps", "AUTO_FAMILIES",
+           "AUTO_FTOL", "sample_pixels"]
 
 #: The families tried by default (names of `jaxps.reflectance.by_name`).
 AUTO_FAMILIES = ("torrance-sparrow", "trowbridge-reitz", "phong")
@@ -88,6 +89,9 @@ class AutoMap:
     diffuse_fraction: float = 0.0
     """The fraction of the subsample that the first fit's diffuse part explained clearly
     better (step 4; 0 without the check)."""
+    fit_mask: np.ndarray | None = None
+    """``(len(pixels),)`` bool: the pixels of the subsample the final fit used (step 4's
+    refit leaves out those the diffuse part explains), or ``None``: all of them."""
 
     @property
     def fit(self):
@@ -169,19 +173,10 @@ def auto_map(
     shared = {} if named else {name: shared_family_map(m) for name, m in maps.items()}
     shared = {name: m for name, m in shared.items() if m is not None}
     maps.update(shared)
-    kwargs = dict(n_starts=1, robust=robust, ftol=AUTO_FTOL)
-    kwargs.update(fit_kwargs)
-    if imax is not None:
-        kwargs["imax"] = imax
-    if views is not None:
-        v = np.asarray(views).reshape(-1, 3)
-        if v.shape[0] != flat.shape[1]:
-            raise ValueError(f"auto_map: views must give one vector per pixel "
-                             f"({flat.shape[1]}), got shape {np.shape(views)}")
-        kwargs["views"] = v[sel]
+    kwargs = _joint_kwargs(robust, imax, views, flat.shape[1], sel, fit_kwargs)
     sub = flat[:, sel]
     comparison = compare_models(sub, lights, maps, **kwargs)
-    mixed, fraction = False, 0.0
+    mixed, fraction, fit_mask = False, 0.0, None
     if materials:
         wins, fraction = _diffuse_wins(sub, lights, comparison, kwargs)
         mixed = fraction >= MIXED_FRACTION
@@ -189,7 +184,8 @@ def auto_map(
         # fit (a surface matte nearly everywhere: the first fit is kept, the diffuse part
         # offered).
         if mixed and np.sum(~wins) >= max(MIN_REFIT_PIXELS, 0.1 * wins.size):
-            comparison = compare_models(sub, lights, maps, mask=~wins, **kwargs)
+            fit_mask = ~wins
+            comparison = compare_models(sub, lights, maps, mask=fit_mask, **kwargs)
     comparison = dataclasses.replace(comparison, fits={
         name: as_family_fit(res) if name in shared else res
         for name, res in comparison.fits.items()})
@@ -198,7 +194,123 @@ def auto_map(
     return AutoMap(rmap=rmap, name=best, comparison=comparison, pixels=sel,
                    seconds=time.perf_counter() - t0,
                    alternatives=(rmap.diffuse_part(),) if mixed else (),
-                   diffuse_fraction=fraction)
+                   diffuse_fraction=fraction, fit_mask=fit_mask)
+
+
+def _joint_kwargs(robust, imax, views, n_total, sel, fit_kwargs) -> dict:
+    """The keyword arguments of the fits' [`joint`][jaxps.fit.joint] calls on the subsample
+    ``sel`` of ``n_total`` pixels (``views`` given for all of them, or ``None``)."""
+    kwargs = dict(n_starts=1, robust=robust, ftol=AUTO_FTOL)
+    kwargs.update(fit_kwargs)
+    if imax is not None:
+        kwargs["imax"] = imax
+    if views is not None:
+        v = np.asarray(views).reshape(-1, 3)
+        if v.shape[0] != n_total:
+            raise ValueError(f"auto_map: views must give one vector per pixel "
+                             f"({n_total}), got shape {np.shape(views)}")
+        kwargs["views"] = v[sel]
+    return kwargs
+
+
+@dataclasses.dataclass(frozen=True)
+class ChannelMaps:
+    """Result of [`auto_map_channels`][jaxps.fit.auto_map_channels]: ``grey`` the
+    [`AutoMap`][jaxps.fit.AutoMap] of the channels' grey combination (family, materials,
+    subsample), and per channel ``rmaps`` (the refitted map), ``fits`` (its
+    [`FitResult`][jaxps.fit.FitResult]) and ``alternatives`` (the maps to choose per pixel
+    besides it: its diffuse part where the grey fit found the surface mixed, else ``()``);
+    ``seconds`` the wall time of all of it."""
+
+    grey: AutoMap
+    rmaps: tuple
+    fits: tuple
+    alternatives: tuple
+    seconds: float
+
+
+def auto_map_channels(
+    images: ArrayLike,
+    lights: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    imax: float | None = None,
+    weights="mean",
+    saturation: ArrayLike | None = None,
+    views: ArrayLike | None = None,
+    robust: bool = True,
+    materials: bool = True,
+    **auto_kwargs,
+) -> ChannelMaps:
+    r"""One fitted map per colour channel of ``images (K, *S, C)`` (channels last; e.g.
+    ``jaxps solve --map auto --per-channel``), for
+    [`jaxps.colour.solve_channels`][] (``rmaps=cm.rmaps, alternatives=cm.alternatives``).
+
+    1. [`auto_map`][jaxps.fit.auto_map] on the grey combination of the channels
+       (`jaxps.io.to_grey` with ``weights``): the family, the material check and the
+       subsample, from all the light there is;
+    2. every channel: a [`joint`][jaxps.fit.joint] fit of that family's parameters on the
+       same subsample (the pixels step 4 of `auto_map` kept, if it refitted), **started
+       from the grey map**, so only how the channel differs is fitted (typically its diffuse
+       albedo relative to a white highlight), and the three fits share the grey fit's
+       compilation.
+
+    A channel fitted on its own from the default start instead meets a rougher outer loss
+    (its light is a third of the grey's) and, measured on a 96-light colour stress folder
+    (``bench_robust``'s broad scene, a spatially varying tint of the diffuse part under a
+    white highlight, 16-bit, calibrated light intensities), stopped in a worse fit: combined
+    mean error 0.48° with separate ``auto_map`` calls, 0.24° with this (grey alone: 0.17°).
+
+    **Arguments:** ``saturation`` the saturated observations, bool ``(K, *S, C)`` (the grey
+    fit leaves out those of any channel, a channel's fit its own); ``mask``, ``imax``,
+    ``views``, ``robust``, ``materials`` and ``auto_kwargs`` (``n_pixels``, ``seed``,
+    ``families``, the fits' ``max_steps``, ...) as for `auto_map`.
+
+    **Returns** a [`ChannelMaps`][jaxps.fit.ChannelMaps]. **Raises** ``ValueError`` for
+    images that are not ``(K, *S, C)``, or as `auto_map` does.
+    """
+    from ..io import to_grey
+    from ._joint import joint
+
+    t0 = time.perf_counter()
+    im = np.asarray(images)
+    if im.ndim < 3:
+        raise ValueError(f"auto_map_channels: images must be (K, *S, C) with channels last, "
+                         f"got shape {im.shape}; for one channel use auto_map")
+    sat = None
+    if saturation is not None:
+        sat = np.asarray(saturation)
+        if sat.shape != im.shape or sat.dtype != bool:
+            raise ValueError(
+                f"auto_map_channels: saturation must be a bool array of the images' shape "
+                f"{im.shape}, got {sat.dtype} {sat.shape}")
+    grey = to_grey(im, weights=weights)
+    am = auto_map(grey, lights, mask=mask, imax=imax, robust=robust, views=views,
+                  saturation=None if sat is None else sat.any(axis=-1),
+                  materials=materials, **auto_kwargs)
+    # (the channels start from the grey map: not from the caller's start maps)
+    fit_kwargs = {k: v for k, v in auto_kwargs.items()
+                  if k not in ("families", "n_pixels", "seed", "starts")}
+    k = im.shape[0]
+    kwargs = _joint_kwargs(robust, imax, views, grey.reshape(k, -1).shape[1], am.pixels,
+                           fit_kwargs)
+    if am.fit_mask is not None:
+        kwargs["mask"] = am.fit_mask
+    # In the grey fit's own map type (its compilation, jaxps.fit._family), unless the
+    # caller named the families' own parameters (then auto_map fitted those types too).
+    named = {"fixed", "transforms", "starts"} & set(auto_kwargs)
+    start = None if named else shared_family_map(am.rmap)
+    fits = []
+    for c in range(im.shape[-1]):
+        ch = im[..., c].reshape(k, -1)[:, am.pixels]
+        if sat is not None:
+            ch = np.where(sat[..., c].reshape(k, -1)[:, am.pixels], np.zeros((), ch.dtype), ch)
+        res = joint(ch, lights, am.rmap if start is None else start, **kwargs)
+        fits.append(res if start is None else as_family_fit(res))
+    rmaps = tuple(f.rmap for f in fits)
+    alternatives = tuple((m.diffuse_part(),) if am.alternatives else () for m in rmaps)
+    return ChannelMaps(grey=am, rmaps=rmaps, fits=tuple(fits), alternatives=alternatives,
+                       seconds=time.perf_counter() - t0)
 
 
 def _diffuse_wins(sub, lights, comparison: ModelComparison, kwargs):
