@@ -248,10 +248,11 @@ def _load_folder(args, open_stack=None, with_saturated=False):
             images = _per_pixel(images, lambda a, i: divide_intensities(a, e[i]))
         if args.grey and images.ndim == 4:
             from .io import to_grey
+            from .io._images import any_over_channels
 
             images = _per_pixel(images, lambda a, i: to_grey(a), grey=True)
             if isinstance(saturated, np.ndarray):
-                saturated = saturated.any(axis=-1)
+                saturated = any_over_channels(saturated)
         camera = None
         kpath = Path(args.intrinsics) if args.intrinsics else (
             d / "K.txt" if d.is_dir() else None)
@@ -512,6 +513,7 @@ def _cmd_solve(args, job: bool = False) -> int:
     from ._heap import release_freed_memory
     from .integrate import integrate
     from .io import DataError, channel_albedo, to_grey, write_results
+    from .io._images import any_over_channels
 
     t_start = time.perf_counter()
     if args.imax is not None and not (np.isfinite(args.imax) and args.imax > 0):
@@ -560,7 +562,7 @@ def _cmd_solve(args, job: bool = False) -> int:
     # Saturated observations (any channel clipped, found before the intensities were divided
     # out) are dropped by the grey solve and the map fit.
     sat_grey = None if saturated is None else (
-        saturated.any(axis=-1) if saturated.ndim == 4 else saturated)
+        any_over_channels(saturated) if saturated.ndim == 4 else saturated)
     # --per-channel: each channel its own slice (solve_channels)
     sat_colour = saturated if args.per_channel and sat_grey is not None \
         and saturated.ndim == 4 else None

@@ -277,6 +277,33 @@ def test_to_grey_and_channel_albedo():
     assert np.all(rho[~mask] == 0)
 
 
+@pytest.mark.parametrize("k", [3, 8, 11])
+def test_channel_albedo_is_the_least_squares_scale_for_any_light_count(k, rng):
+    """The sums run over blocks of lights (`_ALBEDO_BLOCK`): the same least-squares scale
+    as the float64 formula for any K, float32 images included."""
+    imgs = rng.random((k, 6, 7, 3)).astype(np.float32)
+    shading = rng.random((k, 6, 7)).astype(np.float32)
+    shading[:, 0, 0] = 0.0  # unlit: albedo 0
+    mask = rng.random((6, 7)) < 0.7
+    mask[0, 0] = True
+    rho = jio.channel_albedo(imgs, shading, mask=mask)
+    s64, i64 = shading.astype(np.float64), imgs.astype(np.float64)
+    want = np.einsum("khw,khwc->hwc", s64, i64) / np.maximum(
+        np.einsum("khw,khw->hw", s64, s64), 1e-300)[..., None]
+    inside = mask.copy()
+    inside[0, 0] = False
+    np.testing.assert_allclose(rho[inside], want[inside], rtol=1e-6)
+    assert np.all(rho[~mask] == 0) and np.all(rho[0, 0] == 0)
+
+
+def test_any_over_channels_is_any_of_the_last_axis(rng):
+    from jaxps.io._images import any_over_channels
+
+    for c in (1, 3, 4):
+        flags = rng.random((5, 4, 3, c)) < 0.2
+        np.testing.assert_array_equal(any_over_channels(flags), flags.any(axis=-1))
+
+
 # --------------------------------------------------------------------- linearise / divide
 
 

@@ -270,6 +270,7 @@ def auto_map_channels(
     images that are not ``(K, *S, C)``, or as `auto_map` does.
     """
     from ..io import to_grey
+    from ..io._images import any_over_channels
     from ._joint import joint
 
     t0 = time.perf_counter()
@@ -286,7 +287,7 @@ def auto_map_channels(
                 f"{im.shape}, got {sat.dtype} {sat.shape}")
     grey = to_grey(im, weights=weights)
     am = auto_map(grey, lights, mask=mask, imax=imax, robust=robust, views=views,
-                  saturation=None if sat is None else sat.any(axis=-1),
+                  saturation=None if sat is None else any_over_channels(sat),
                   materials=materials, **auto_kwargs)
     # (the channels start from the grey map: not from the caller's start maps)
     fit_kwargs = {k: v for k, v in auto_kwargs.items()

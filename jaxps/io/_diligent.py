@@ -40,7 +40,7 @@ from .. import lights as _lights_mod
 from ..camera import Camera
 from ..solver._observations import raw_saturation
 from ._errors import DataError
-from ._images import _read_png, load_images, read_image, to_grey
+from ._images import _read_png, any_over_channels, load_images, read_image, to_grey
 from ._lights import check_directions, check_intensities, read_table
 from ._linearize import _divide_in_place as _divide  # the loader owns its images
 from ._linearize import linearize as _linearize
@@ -249,7 +249,7 @@ def load_diligent(
     if grey and images.ndim == 4:
         images = to_grey(images)
         if saturated is not None:
-            saturated = saturated.any(axis=-1)
+            saturated = any_over_channels(saturated)
     mpath = d / "mask.png"
     mask = _read_mask(mpath, hw) if mpath.exists() else None
     normals = _read_normals(d, hw)

@@ -417,6 +417,18 @@ def to_grey(images, *, weights="mean") -> np.ndarray:
     return (a @ w.astype(a.dtype)).astype(a.dtype)
 
 
+def any_over_channels(flags) -> np.ndarray:
+    """``flags (..., C)`` bool → ``(...)``: set where any channel is (e.g. the saturated
+    observations of a colour stack, for its grey). The same as ``flags.any(axis=-1)``, by
+    ORing the channel slices: NumPy's reduction over a short last axis is ~10× slower
+    (measured: 0.63 vs 0.05 s for a 96 × 512 × 612 × 3 stack)."""
+    flags = np.asarray(flags, bool)
+    out = flags[..., 0].copy()
+    for j in range(1, flags.shape[-1]):
+        out |= flags[..., j]
+    return out
+
+
 def channel_albedo(images, shading, *, mask=None) -> np.ndarray:
     r"""Per-channel albedo for one normal per pixel (lecture: "per-channel albedo, one normal").
 
@@ -442,16 +454,24 @@ def channel_albedo(images, shading, *, mask=None) -> np.ndarray:
         )
     k, h, w, c = i.shape
     inside = np.ones((h, w), bool) if mask is None else np.asarray(mask, bool)
-    rows, cols = np.nonzero(inside)
-    # Only the pixels inside the mask, light by light, accumulated in float64: no float64
-    # copy of the whole stack (a 96-image 612×512 colour stack: 0.7 GB).
-    num = np.zeros((rows.size, c))
-    den = np.zeros(rows.size)
-    for light in range(k):
-        sl = s[light, rows, cols].astype(np.float64)
-        num += i[light, rows, cols].astype(np.float64) * sl[:, None]
-        den += sl * sl
-    rho = np.zeros((h, w, c))
+    idx = np.flatnonzero(inside)
+    flat_i, flat_s = i.reshape(k, h * w, c), s.reshape(k, h * w)
+    # Only the pixels inside the mask, by blocks of lights (sums within a block in the
+    # images' type, across blocks in float64): no float64 copy of the whole stack (a
+    # 96-image 612×512 colour stack: 0.7 GB). Measured on that stack: 0.19 s (light by
+    # light with 2-D indices: 0.54 s).
+    num = np.zeros((idx.size, c))
+    den = np.zeros(idx.size)
+    for lo in range(0, k, _ALBEDO_BLOCK):
+        sl = np.take(flat_s[lo:lo + _ALBEDO_BLOCK], idx, axis=1)
+        il = np.take(flat_i[lo:lo + _ALBEDO_BLOCK], idx, axis=1)
+        num += np.einsum("kn,knc->nc", sl, il)
+        den += np.einsum("kn,kn->n", sl, sl)
+    rho = np.zeros((h * w, c))
     pos = den > 0
-    rho[rows[pos], cols[pos]] = num[pos] / den[pos, None]
-    return rho
+    rho[idx[pos]] = num[pos] / den[pos, None]
+    return rho.reshape(h, w, c)
+
+
+#: Lights per block of `channel_albedo`'s sums.
+_ALBEDO_BLOCK = 8
