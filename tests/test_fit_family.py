@@ -162,11 +162,22 @@ def test_auto_map_refuses_a_saturation_mask_of_another_shape_or_type(bad):
         jaxps.fit.auto_map(np.ones((6, 4, 4), np.float32), lights, saturation=bad)
 
 
-def test_auto_map_finds_a_surface_matte_in_places():
+def test_auto_map_finds_a_surface_matte_in_places(monkeypatch):
     """Shiny on the left half, matte on the right: the first fit's diffuse part explains
     the matte pixels clearly better, so the map is refitted on the others and its diffuse
     part is offered per pixel (`jaxps.solve_models`); on the single-material sphere of
-    the test above nothing is offered."""
+    the test above nothing is offered. The refit's inner solves have the first fit's chunk
+    (one compilation; a chunk of the masked count cost ~10 s cold)."""
+    import jaxps.fit._joint as joint_module
+
+    chunks = set()
+    solve = joint_module.solve
+
+    def spy(*args, **kwargs):
+        chunks.add(kwargs.get("chunk_size"))
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(joint_module, "solve", spy)
     lights = np.asarray(jaxps.lights.dome(12, max_zenith_deg=45))
     s = jaxps.surfaces.sphere(20)
     truth = rf.three_lobed(rf.TorranceSparrowLobe(1.0, 3.0), 0.5, 0.0)
@@ -178,6 +189,8 @@ def test_auto_map_finds_a_surface_matte_in_places():
     am = jaxps.fit.auto_map(images, lights, mask=s.mask, n_pixels=120)
     assert am.diffuse_fraction > jaxps.fit._auto.MIXED_FRACTION
     assert len(am.alternatives) == 1
+    assert am.fit_mask is not None and 0.2 < am.fit_mask.mean() < 0.8  # refitted on a part
+    assert chunks == {128}
     assert float(am.alternatives[0].lobes[0].albedo) == 0.0
     res = jaxps.solve_models(images, lights, (am.rmap, *am.alternatives), mask=s.mask,
                              robust=True)

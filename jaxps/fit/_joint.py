@@ -202,9 +202,11 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
 
 
 def fit_chunk_size(n_pixels: int) -> int | None:
-    """The ``chunk_size`` of a fit's inner solves on ``n_pixels`` pixels: one chunk of their
-    own size (a power of two; the solver's default buckets start at 16 384 pixels, 32x the
-    work of a 500-pixel subsample), or ``None`` (the default) from 65 536 pixels on."""
+    """The ``chunk_size`` of a fit's inner solves on images of ``n_pixels`` pixels (the
+    mask's count does not matter: a fit of the same images on other pixels compiles
+    nothing new): one chunk of their own size (a power of two; the solver's default buckets
+    start at 16 384 pixels, 32x the work of a 500-pixel subsample), or ``None`` (the
+    default) from 65 536 pixels on."""
     n = max(int(n_pixels), 1)
     return 1 << (n - 1).bit_length() if n < 65536 else None
 
@@ -296,7 +298,9 @@ def joint(
         gauge = gauge or f"per-pixel I_max (eq. 16); user-fixed: {fixed}"
     packer = Packer(tree0, fixed=fixed_list, transforms=transforms)
     solve_kw = {"multistart": bool(inner_multistart), "robust": bool(robust)}
-    n_fit = fit_chunk_size(int(jnp.sum(m)))
+    # Of the image's own size, masked pixels included: a refit of the same images on other
+    # pixels (auto_map's material check) reuses the compiled inner solver.
+    n_fit = fit_chunk_size(int(m.size))
     if n_fit is not None:
         solve_kw["chunk_size"] = n_fit
     if solve_max_steps is not None:
