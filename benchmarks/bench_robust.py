@@ -23,8 +23,8 @@ Rows: the NumPy baselines of ``robust_baselines.py`` (LS on all observations, L1
 trimmed LS) and the jaxps rows of ``JAXPS_METHODS`` below (`jaxps.solve` with a Lambertian map,
 plain and with ``loss="cauchy"``, and "jaxps auto": what ``jaxps solve --map auto`` runs —
 `jaxps.fit.auto_map`: robust joint fits of three-lobed maps with a Torrance–Sparrow, a
-Trowbridge–Reitz and a Phong lobe on a 500-pixel subsample, chosen by BIC, then
-`jaxps.solve` with the chosen map). ``--jaxps-kwargs '{"robust": true}'`` passes extra
+Trowbridge–Reitz and a Phong lobe on a 500-pixel subsample, chosen by consensus, then
+`jaxps.solve_models` with the chosen map and its alternatives). ``--jaxps-kwargs '{"robust": true}'`` passes extra
 keywords to every jaxps call (for options the solver may grow). Two **bound** rows say what
 no method of its kind can beat on the render: Lambertian least squares on exactly the
 observations that are diffuse within 3σ (an oracle that knows the shadows and highlights),

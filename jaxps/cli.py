@@ -315,7 +315,7 @@ def _check_integrate_camera(args, camera) -> None:
 def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=None,
               saturation=None, with_alternatives=False):
     """``--map auto``: `jaxps.fit.auto_map` (robust joint fits of three-lobed maps with a
-    Torrance–Sparrow, Trowbridge–Reitz and Phong lobe on a subsample, chosen by BIC):
+    Torrance–Sparrow, Trowbridge–Reitz and Phong lobe on a subsample, chosen by consensus):
     ``(rmap, fit)``, with ``with_alternatives`` also the maps to choose per pixel besides it
     (``AutoMap.alternatives``; without, the material check is not run)."""
     try:
@@ -333,7 +333,8 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
 
         raise DataError(None, f"--map auto: {e}", "check the mask and the images") from None
     print(f"--map auto: {'robust ' if robust else ''}joint fits on {res.pixels.size} pixels "
-          f"({res.seconds:.1f} s); chosen by BIC: {res.name}", file=out_stream)
+          f"({res.seconds:.1f} s); chosen by consensus: {res.name} "
+          f"({_consensus_text(res)})", file=out_stream)
     print(str(res.comparison), file=out_stream)
     print(str(res.fit.report), file=out_stream)
     if res.alternatives:
@@ -345,6 +346,12 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
     if with_alternatives:
         return res.rmap, res.fit, res.alternatives
     return res.rmap, res.fit
+
+
+def _consensus_text(am) -> str:
+    """The families' consensus scores of an `AutoMap`, best first, for the log."""
+    rows = sorted(am.consensus.items(), key=lambda kv: kv[1])
+    return "unexplained observations: " + ", ".join(f"{n} {v:.0f}" for n, v in rows)
 
 
 def _auto_map_channels(images, lights, mask, imax, out_stream, robust=True, views=None,
@@ -364,8 +371,8 @@ def _auto_map_channels(images, lights, mask, imax, out_stream, robust=True, view
         raise DataError(None, f"--map auto: {e}", "check the mask and the images") from None
     am = cm.grey
     print(f"--map auto --per-channel: {'robust ' if robust else ''}joint fits on "
-          f"{am.pixels.size} pixels of the grey images ({am.seconds:.1f} s); chosen by BIC: "
-          f"{am.name}", file=out_stream)
+          f"{am.pixels.size} pixels of the grey images ({am.seconds:.1f} s); chosen by "
+          f"consensus: {am.name} ({_consensus_text(am)})", file=out_stream)
     print(str(am.comparison), file=out_stream)
     print(str(am.fit.report), file=out_stream)
     if am.alternatives:

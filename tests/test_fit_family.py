@@ -1,5 +1,7 @@
 """`jaxps.fit._family`: the three forescatter families of ``auto_map`` as one map type."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,6 +85,10 @@ def test_each_family_keeps_its_transform():
         kinds[name] = p.kinds[p.names.index("lobe_terms[0].shape")]
         assert "lobe_terms[0].family" not in p.names  # an integer: never fitted
     assert kinds == {"torrance-sparrow": "log", "trowbridge-reitz": "sigmoid", "phong": "log"}
+    # ... and their outer Jacobians, taken in the natural values, share one compilation.
+    packers = [Packer({"rmap": shared_family_map(make())}) for make in FAMILY_MAPS.values()]
+    assert len({p.natural_spec() for p in packers}) == 1
+    assert len({p.static_spec() for p in packers}) == 2  # the sigmoid's differs
 
 
 def test_auto_map_compiles_one_solver_for_the_three_families():
@@ -153,6 +159,33 @@ def test_auto_map_leaves_the_saturated_observations_out():
     am = jaxps.fit.auto_map(loaded, lights, mask=s.mask, n_pixels=120, saturation=saturated)
     assert am.name == "torrance-sparrow"
     assert float(am.rmap.lobes[0].roughness) == pytest.approx(3.0, rel=0.02)
+
+
+def test_auto_map_chooses_the_family_that_explains_the_most_observations(monkeypatch):
+    """Step 3 chooses by the consensus score, not by the BIC table's order: with the
+    table's rows reversed (a robust fit's BIC counts each family's own inliers), the
+    Torrance–Sparrow map of the render is still chosen, as the one whose solution leaves
+    the fewest observations unexplained."""
+    import jaxps.fit._auto as auto_module
+
+    real = auto_module.compare_models
+
+    def reversed_rows(*args, **kwargs):
+        cmp = real(*args, **kwargs)
+        return dataclasses.replace(cmp, rows=cmp.rows[::-1])
+
+    monkeypatch.setattr(auto_module, "compare_models", reversed_rows)
+    lights = np.asarray(jaxps.lights.dome(12, max_zenith_deg=45))
+    s = jaxps.surfaces.sphere(20)
+    truth = rf.three_lobed(rf.TorranceSparrowLobe(1.0, 3.0), 0.5, 0.0)
+    images = np.asarray(jaxps.render(s.normals, lights, truth, imax=1.0, mask=s.mask))
+    am = jaxps.fit.auto_map(images, lights, mask=s.mask, n_pixels=120)
+    assert am.comparison.rows[0]["name"] != "torrance-sparrow"
+    assert am.name == "torrance-sparrow" == min(am.consensus, key=am.consensus.get)
+    assert sorted(am.consensus) == sorted(jaxps.fit.AUTO_FAMILIES)
+    assert all(v >= 0 for v in am.consensus.values())
+    assert am.consensus["torrance-sparrow"] < 0.5 * min(
+        v for k, v in am.consensus.items() if k != "torrance-sparrow")
 
 
 @pytest.mark.parametrize("bad", [np.zeros((6, 4, 4)), np.zeros((6, 4), bool)])

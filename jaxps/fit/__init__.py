@@ -16,7 +16,8 @@ estimates of the parameters are needed." jaxps is differentiable, so this module
 - [`compare_models`][jaxps.fit.compare_models]: several maps fitted to the same data, one
   table of residuals, AIC/BIC and reconstruction errors;
 - [`auto_map`][jaxps.fit.auto_map]: the map of ``jaxps solve --map auto``, chosen among
-  several lobe families by BIC and fitted robustly on a subsample, and
+  several lobe families by consensus (the most observations explained) and fitted robustly
+  on a subsample, and
   [`auto_map_channels`][jaxps.fit.auto_map_channels]: one such map per colour channel.
 
 Every fit returns a [`FitResult`][jaxps.fit.FitResult] with ``.rmap`` (a map like any other),

@@ -10,8 +10,18 @@ benchmarks):
    by default: the inner solves are outlier-aware (``solve(..., robust=True)``) and the
    outer loss runs over their inliers, so cast shadows and highlights the map cannot
    explain do not bend the lobe;
-3. model selection by BIC ([`compare_models`][jaxps.fit.compare_models]): the family with
-   the lowest $M\ln(\mathrm{RSS}/M) + k\ln M$ over its used observations wins;
+3. model selection by **consensus**: the family whose robust solution of the subsample
+   explains the most of its observations wins, by the truncated-quadratic (MSAC) score of
+   [`jaxps.solve_models`][] summed over the pixels of the fit (`AutoMap.consensus`; an
+   unsolved pixel counts all its observations), ties going to the lower BIC of
+   [`compare_models`][jaxps.fit.compare_models]' table. The BIC,
+   $M\ln(\mathrm{RSS}/M) + k\ln M$, is not used to choose: a robust fit's $M$ counts
+   that family's own inliers, so the families' BICs compare different observations. Measured
+   on a surface of graded roughness (six bands of Cook–Torrance m = 0.05–0.35, K = 50, 128²,
+   the renderer of ``benchmarks/bench_robust.py``): float rounding of the fits alone put
+   Trowbridge–Reitz (0.53° mean error) or Torrance–Sparrow (0.33°) first by BIC, while the
+   consensus ranked Torrance–Sparrow and Phong (0.33°) ahead of Trowbridge–Reitz both times;
+   on the single-material and three-material stress scenes both choose the same family;
 4. **materials** (``materials=True``): the subsample is solved with the chosen map and with
    its diffuse part (`MLobedMap.diffuse_part`: the forescatter lobe off) and each pixel
    scored by [`jaxps.solve_models`][]' consensus. One fitted map rarely explains a whole
@@ -92,6 +102,10 @@ class AutoMap:
     fit_mask: np.ndarray | None = None
     """``(len(pixels),)`` bool: the pixels of the subsample the final fit used (step 4's
     refit leaves out those the diffuse part explains), or ``None``: all of them."""
+    consensus: dict = dataclasses.field(default_factory=dict)
+    """``{family: score}``: the consensus score of each family's final solution summed over
+    the pixels of the fit (step 3, in outliers: lower is better; the chosen one is the
+    lowest)."""
 
     @property
     def fit(self):
@@ -189,12 +203,34 @@ def auto_map(
     comparison = dataclasses.replace(comparison, fits={
         name: as_family_fit(res) if name in shared else res
         for name, res in comparison.fits.items()})
-    best = comparison.rows[0]["name"]
+    scores = _consensus(sub, lights, comparison, kwargs, fit_mask)
+    best = min((r["name"] for r in comparison.rows), key=lambda name: scores[name])
     rmap = comparison.fits[best].rmap
     return AutoMap(rmap=rmap, name=best, comparison=comparison, pixels=sel,
                    seconds=time.perf_counter() - t0,
                    alternatives=(rmap.diffuse_part(),) if mixed else (),
-                   diffuse_fraction=fraction, fit_mask=fit_mask)
+                   diffuse_fraction=fraction, fit_mask=fit_mask, consensus=scores)
+
+
+def _consensus(sub, lights, comparison: ModelComparison, kwargs, fit_mask) -> dict:
+    """Step 3: ``{family: consensus score}`` of every fit's final solution of the subsample
+    ``sub (K, n)`` (`jaxps.solver._choose.score_solutions`, at the levels the fits' inner
+    solves used), summed over ``fit_mask`` (``None``: every pixel); an unsolved pixel
+    scores K."""
+    from ..solver._choose import score_solutions
+    from ..solver._observations import default_shadow_threshold
+
+    names = list(comparison.fits)
+    fits = [comparison.fits[name] for name in names]
+    thr = kwargs.get("shadow_threshold")
+    thr = float(default_shadow_threshold(sub) if thr is None else thr)  # as fit.joint's
+    scores = score_solutions(sub, lights, [f.rmap for f in fits],
+                             [f.solve_result for f in fits], shadow_threshold=thr,
+                             views=kwargs.get("views"))
+    scores = np.where(np.isfinite(scores), scores, float(sub.shape[0]))
+    if fit_mask is not None:
+        scores = scores[:, np.asarray(fit_mask, bool)]
+    return {name: float(np.sum(sc)) for name, sc in zip(names, scores)}
 
 
 def _joint_kwargs(robust, imax, views, n_total, sel, fit_kwargs) -> dict:

@@ -175,7 +175,11 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
     jit with the Jacobian compiled 1.6x longer)."""
     imax_given = imax_flat is not None
     rmap0 = packer.build(jnp.asarray(packer.u0))["rmap"]
-    spec = packer.static_spec()
+    # The Jacobian in the natural values x = T(u), times dx/du on the host: the compiled
+    # function does not depend on the transforms (the three forescatter families of
+    # auto_map, Trowbridge–Reitz's shape by a sigmoid, the others by a log, share one:
+    # ~1 s less compilation cold).
+    spec = packer.natural_spec()
     if spec is None:  # a leaf that cannot be a static argument: compiled for this fit only
         one_fit = jax.jit(functools.partial(_outer_body, lambda uu: packer.build(uu)["rmap"]),
                           static_argnames="imax_given")
@@ -183,8 +187,10 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
     def outer(u, *args):
         if spec is None:
             return one_fit(u, *args, imax_given=imax_given)
-        return stored_call("outer", _outer_compiled, _outer_traced, {}, rmap0, u, *args, spec,
-                           imax_given)
+        x = jnp.asarray(packer.values(u), clean.dtype)
+        e, jac, n_used, n_px = stored_call("outer", _outer_compiled, _outer_traced, {}, rmap0,
+                                           x, *args, spec, imax_given)
+        return e, jac * jnp.asarray(packer.jacobian_diag(u), clean.dtype), n_used, n_px
 
     def evaluate(u, full=False):
         u = jnp.asarray(u, clean.dtype)

@@ -216,6 +216,18 @@ class Packer:
             return None
         return spec
 
+    def natural_spec(self):
+        """`static_spec` with every fitted slot's transform the identity: the spec of a
+        function of the natural values $x = T(u)$ (`values`), which does not depend on the
+        transforms (the fits of maps that differ only in them share its compilation; the
+        derivative in $u$ is that in $x$ times `jacobian_diag`). ``None`` as `static_spec`."""
+        spec = self.static_spec()
+        if spec is None:
+            return None
+        treedef, slots, rest = spec
+        return treedef, tuple((i, "identity", shape, dtype) for i, _, shape, dtype in slots), \
+            rest
+
     @staticmethod
     def build_from_spec(spec, u, tree):
         """`build` from a `static_spec` ``spec`` and a ``tree`` of the packer's structure

@@ -45,7 +45,7 @@ from ._dispatch import image_levels
 from ._observations import mark_saturated, usable
 from ._result import SolveResult
 
-__all__ = ["solve_models", "consensus_scores", "CHOICE_MARGIN"]
+__all__ = ["solve_models", "consensus_scores", "score_solutions", "CHOICE_MARGIN"]
 
 #: A later map replaces an earlier one's solution only if its consensus score is lower by more
 #: than this many outliers (module docs).
@@ -140,6 +140,40 @@ def _select(results, choice):
     return jax.tree_util.tree_map(pick, *results)
 
 
+def score_solutions(images, lights, maps, results, **solve_kwargs) -> np.ndarray:
+    r"""The consensus scores $S$ (module docs) ``(M, N)`` float64 of the solutions
+    ``results[j]`` (`SolveResult`\ s) of ``maps[j]`` at every pixel of ``images (K, *S)``
+    (flat; ``inf`` where a solve left the pixel unsolved), with the observation levels the
+    solves used: pass the ``solve_kwargs`` they were solved with (``mask``,
+    ``shadow_threshold``, ``saturation``, ``noise_std``, ``camera`` / ``views``). The noise
+    scale is shared by all maps, so their scores compare the same observations."""
+    first = results[0]
+    shape = first.status.shape
+    arr = np.asarray(images)
+    k = arr.shape[0]
+    flat = arr.reshape(k, -1)
+    dtype = first.normals.dtype
+    if flat.dtype != dtype:
+        flat = flat.astype(dtype)
+    # The levels the solves used (`jaxps.solver._dispatch.image_levels`, after the flagged
+    # saturated observations are marked as `solve` marks them).
+    thr, sat = solve_kwargs.get("shadow_threshold"), solve_kwargs.get("saturation", "auto")
+    if sat is not None and not isinstance(sat, str) and np.ndim(sat) > 0:
+        flat, thr, sat = mark_saturated(flat, np.asarray(sat, bool).reshape(flat.shape), thr,
+                                        dtype)
+    mask = solve_kwargs.get("mask")
+    noise_std = solve_kwargs.get("noise_std")
+    thr, level, noise_image = image_levels(
+        flat, shape, None if mask is None else np.asarray(mask, bool).reshape(-1), thr, sat,
+        noise_std, dtype)
+    sigma = _noise(noise_image, results, noise_std)
+    views = valid.views(solve_kwargs.get("camera"), shape, dtype, solve_kwargs.get("views"))
+    views = None if views is None else np.asarray(views)  # (N, 3), as the solves saw them
+    return np.stack([consensus_scores(flat, lights, m, r, threshold=thr, level=level,
+                                      sigma=sigma, views=views)
+                     for m, r in zip(maps, results)])
+
+
 def solve_models(
     images,
     lights,
@@ -195,29 +229,8 @@ def solve_models(
     if len(maps) == 1:
         return eqx.tree_at(lambda r: r.model, first, jnp.zeros(shape, jnp.int8),
                            is_leaf=lambda x: x is None)
-    arr = np.asarray(images)
-    k = arr.shape[0]
-    flat = arr.reshape(k, -1)
-    dtype = first.normals.dtype
-    if flat.dtype != dtype:
-        flat = flat.astype(dtype)
-    # The levels the solves used (`jaxps.solver._dispatch.image_levels`, after the flagged
-    # saturated observations are marked as `solve` marks them).
-    thr, sat = solve_kwargs.get("shadow_threshold"), solve_kwargs.get("saturation", "auto")
-    if sat is not None and not isinstance(sat, str) and np.ndim(sat) > 0:
-        flat, thr, sat = mark_saturated(flat, np.asarray(sat, bool).reshape(flat.shape), thr,
-                                        dtype)
-    mask = solve_kwargs.get("mask")
-    noise_std = solve_kwargs.get("noise_std")
-    thr, level, noise_image = image_levels(
-        flat, shape, None if mask is None else np.asarray(mask, bool).reshape(-1), thr, sat,
-        noise_std, dtype)
-    sigma = _noise(noise_image, results, noise_std)
-    views = valid.views(solve_kwargs.get("camera"), shape, dtype, solve_kwargs.get("views"))
-    views = None if views is None else np.asarray(views)  # (N, 3), as the solves saw them
-    scores = [consensus_scores(flat, lights, m, r, threshold=thr, level=level, sigma=sigma,
-                               views=views) for m, r in zip(maps, results)]
-    choice = np.zeros(flat.shape[1], np.int8)
+    scores = score_solutions(images, lights, maps, results, **solve_kwargs)
+    choice = np.zeros(scores.shape[1], np.int8)
     best = scores[0].copy()
     best_ok = np.asarray(first.ok).reshape(-1).copy()
     for j in range(1, len(maps)):
