@@ -200,10 +200,11 @@ def auto_map(
         if mixed and np.sum(~wins) >= max(MIN_REFIT_PIXELS, 0.1 * wins.size):
             fit_mask = ~wins
             comparison = compare_models(sub, lights, maps, mask=fit_mask, **kwargs)
+    # (scored as the shared map type: one compilation of the scoring for the three families)
+    scores = _consensus(sub, lights, comparison, kwargs, fit_mask)
     comparison = dataclasses.replace(comparison, fits={
         name: as_family_fit(res) if name in shared else res
         for name, res in comparison.fits.items()})
-    scores = _consensus(sub, lights, comparison, kwargs, fit_mask)
     best = min((r["name"] for r in comparison.rows), key=lambda name: scores[name])
     rmap = comparison.fits[best].rmap
     return AutoMap(rmap=rmap, name=best, comparison=comparison, pixels=sel,
