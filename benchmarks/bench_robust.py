@@ -24,15 +24,18 @@ trimmed LS) and the jaxps rows of ``JAXPS_METHODS`` below (`jaxps.solve` with a 
 plain and with ``loss="cauchy"``, and "jaxps auto": what ``jaxps solve --map auto`` runs —
 `jaxps.fit.auto_map`: robust joint fits of three-lobed maps with a Torrance–Sparrow, a
 Trowbridge–Reitz and a Phong lobe on a 500-pixel subsample, chosen by consensus, then
-`jaxps.solve_models` with the chosen map and its alternatives). ``--jaxps-kwargs '{"robust": true}'`` passes extra
-keywords to every jaxps call (for options the solver may grow). Two **bound** rows say what
+`jaxps.solve_models` with the chosen map and its alternatives). ``--jaxps-kwargs
+'{"robust": true}'`` passes extra keywords to every jaxps call (for options the solver may
+grow). Two **bound** rows say what
 no method of its kind can beat on the render: Lambertian least squares on exactly the
 observations that are diffuse within 3σ (an oracle that knows the shadows and highlights),
 and the robust solve with the generating Cook–Torrance map itself. ``--scene`` picks the
 specular preset (`SCENES`): ``narrow`` (the issue's m = 0.08, F0 = 0.2), ``broad``
-(m = 0.15, F0 = 0.5, k_s = 2), or ``mixed`` (`MIXED`: a surface of three materials in
+(m = 0.15, F0 = 0.5, k_s = 2), ``mixed`` (`MIXED`: a surface of three materials in
 vertical bands, narrow on the left 45 %, matte in the middle 10 %, m = 0.3 with F0 = 0.5 and
-k_s = 0.5 on the right; its bound row solves each band with its own generating map).
+k_s = 0.5 on the right) or ``graded`` (`GRADED`: six equal bands of roughness m = 0.05 to
+0.35, a surface whose shine varies across it; no one fitted map explains it); the bound row
+of the banded scenes solves each band with its own generating map.
 Errors are over the mask;
 unsolved pixels count as 90°. Times are wall-clock of one call (jaxps: the first call,
 compile included, and for the solve rows a second, warm call; px/s from the warm call where
@@ -43,6 +46,7 @@ there is one).
     python benchmarks/bench_robust.py --methods LS SBL "jaxps auto"
     python benchmarks/bench_robust.py --scene broad
     python benchmarks/bench_robust.py --scene mixed --size 256 --lights 96
+    python benchmarks/bench_robust.py --scene graded
 """
 
 from __future__ import annotations
@@ -190,16 +194,26 @@ MIXED = (
 )
 
 
-def render_mixed(size: int, k: int, *, noise: float = 0.003, seed: int = 0,
+#: The ``graded`` scene: six equal bands of columns whose Cook–Torrance roughness grows from
+#: m = 0.05 to 0.35 (a surface whose shine varies across it), as `MIXED`.
+GRADED = tuple(((j / 6, (j + 1) / 6), dict(roughness=m, f0=f0, k_s=ks)) for j, (m, f0, ks) in
+               enumerate(((0.05, 0.2, 1.0), (0.08, 0.3, 1.0), (0.12, 0.4, 1.5),
+                          (0.18, 0.5, 1.5), (0.25, 0.5, 1.0), (0.35, 0.6, 0.8))))
+
+#: The scenes made of bands of columns, each its own material.
+BANDED = {"mixed": MIXED, "graded": GRADED}
+
+
+def render_bands(size: int, k: int, bands=MIXED, *, noise: float = 0.003, seed: int = 0,
                  return_truth: bool = False):
-    """The ``mixed`` scene (`MIXED`): `render_scene` once per material (the same geometry,
-    albedo, occluder and noise draw) and each band of columns taken from its own render.
-    Returns as `render_scene`; the truth has ``regions``, a list of ``(band mask (H, W),
-    generating map)``, instead of one ``rmap``."""
+    """A scene of ``bands`` (`MIXED`, `GRADED`): `render_scene` once per material (the same
+    geometry, albedo, occluder and noise draw) and each band of columns taken from its own
+    render. Returns as `render_scene`; the truth has ``regions``, a list of ``(band mask
+    (H, W), generating map)``, instead of one ``rmap``."""
     cols = np.arange(size)[None, :] * np.ones((size, 1)) / size
     images = diffuse = None
     regions, stats = [], {}
-    for (lo, hi), preset in MIXED:
+    for (lo, hi), preset in bands:
         out = render_scene(size, k, noise=noise, seed=seed, return_truth=True, **preset)
         band = (cols >= lo) & (cols < hi)
         images = out[0].copy() if images is None else np.where(band[None], out[0], images)
@@ -283,8 +297,9 @@ def main(argv=None):
     ap.add_argument("--lights", type=int, default=50, help="number of lights (default 50)")
     ap.add_argument("--noise", type=float, default=0.003, help="noise std / max I_max")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--scene", choices=sorted([*SCENES, "mixed"]), default="narrow",
-                    help="specular preset (SCENES): narrow (the issue's m = 0.08) or broad")
+    ap.add_argument("--scene", choices=sorted([*SCENES, *BANDED]), default="narrow",
+                    help="specular preset (SCENES): narrow (the issue's m = 0.08) or broad; "
+                         "or bands of materials (BANDED): mixed, graded")
     ap.add_argument("--methods", nargs="*", default=None,
                     help=f"rows to run (default all): {', '.join([*BASELINES, *JAXPS_METHODS])}, "
                          "bounds")
@@ -301,10 +316,12 @@ def main(argv=None):
         ap.error(f"unknown method(s) {unknown}")
 
     t0 = time.perf_counter()
-    if args.scene == "mixed":
-        images, lights, normals, mask, stats, truth = render_mixed(
-            args.size, args.lights, noise=args.noise, seed=args.seed, return_truth=True)
-        desc = "three Cook-Torrance materials in bands (MIXED)"
+    if args.scene in BANDED:
+        images, lights, normals, mask, stats, truth = render_bands(
+            args.size, args.lights, BANDED[args.scene], noise=args.noise, seed=args.seed,
+            return_truth=True)
+        desc = ("three Cook-Torrance materials in bands (MIXED)" if args.scene == "mixed" else
+                "six bands of Cook-Torrance m = 0.05-0.35 (GRADED)")
     else:
         preset = SCENES[args.scene]
         images, lights, normals, mask, stats, truth = render_scene(

@@ -17,8 +17,8 @@ benchmarks):
    [`compare_models`][jaxps.fit.compare_models]' table. The BIC,
    $M\ln(\mathrm{RSS}/M) + k\ln M$, is not used to choose: a robust fit's $M$ counts
    that family's own inliers, so the families' BICs compare different observations. Measured
-   on a surface of graded roughness (six bands of Cook–Torrance m = 0.05–0.35, K = 50, 128²,
-   the renderer of ``benchmarks/bench_robust.py``): float rounding of the fits alone put
+   on a surface of graded roughness (``benchmarks/bench_robust.py --scene graded``: six
+   bands of Cook–Torrance m = 0.05–0.35, K = 50, 128²): float rounding of the fits alone put
    Trowbridge–Reitz (0.53° mean error) or Torrance–Sparrow (0.33°) first by BIC, while the
    consensus ranked Torrance–Sparrow and Phong (0.33°) ahead of Trowbridge–Reitz both times;
    on the single-material and three-material stress scenes both choose the same family;
