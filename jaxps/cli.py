@@ -332,26 +332,29 @@ def _auto_map(images_grey, lights, mask, imax, out_stream, robust=True, views=No
         from .io import DataError
 
         raise DataError(None, f"--map auto: {e}", "check the mask and the images") from None
-    print(f"--map auto: {'robust ' if robust else ''}joint fits on {res.pixels.size} pixels "
-          f"({res.seconds:.1f} s); chosen by consensus: {res.name} "
-          f"({_consensus_text(res)})", file=out_stream)
-    print(str(res.comparison), file=out_stream)
-    print(str(res.fit.report), file=out_stream)
-    if res.alternatives:
-        print(f"materials: the map's diffuse part explains {100 * res.diffuse_fraction:.1f} % "
-              "of the subsample clearly better (a surface matte or differently shiny in "
-              "places): the map was refitted on the rest, and each pixel is solved with the "
-              "map or its diffuse part, whichever explains more of its observations "
-              "(jaxps.solve_models)", file=out_stream)
+    _print_auto_map(res, "--map auto", "", robust, out_stream,
+                    "the map was refitted on the rest, and each pixel is solved with the map "
+                    "or its diffuse part, whichever explains more of its observations")
     if with_alternatives:
         return res.rmap, res.fit, res.alternatives
     return res.rmap, res.fit
 
 
-def _consensus_text(am) -> str:
-    """The families' consensus scores of an `AutoMap`, best first, for the log."""
-    rows = sorted(am.consensus.items(), key=lambda kv: kv[1])
-    return "unexplained observations: " + ", ".join(f"{n} {v:.0f}" for n, v in rows)
+def _print_auto_map(am, what: str, where: str, robust: bool, out_stream, solved: str) -> None:
+    """The log of an `AutoMap`: the choice with the families' consensus scores (best first),
+    the BIC table, the chosen fit's report and, for a mixed surface, ``solved`` (how its
+    pixels are solved); ``where``: what the subsample was drawn from."""
+    scores = ", ".join(f"{n} {v:.0f}" for n, v in sorted(am.consensus.items(),
+                                                         key=lambda kv: kv[1]))
+    print(f"{what}: {'robust ' if robust else ''}joint fits on {am.pixels.size} pixels"
+          f"{where} ({am.seconds:.1f} s); chosen by consensus: {am.name} (unexplained "
+          f"observations: {scores})", file=out_stream)
+    print(str(am.comparison), file=out_stream)
+    print(str(am.fit.report), file=out_stream)
+    if am.alternatives:
+        print(f"materials: the map's diffuse part explains {100 * am.diffuse_fraction:.1f} % "
+              "of the subsample clearly better (a surface matte or differently shiny in "
+              f"places): {solved} (jaxps.solve_models)", file=out_stream)
 
 
 def _auto_map_channels(images, lights, mask, imax, out_stream, robust=True, views=None,
@@ -370,16 +373,9 @@ def _auto_map_channels(images, lights, mask, imax, out_stream, robust=True, view
 
         raise DataError(None, f"--map auto: {e}", "check the mask and the images") from None
     am = cm.grey
-    print(f"--map auto --per-channel: {'robust ' if robust else ''}joint fits on "
-          f"{am.pixels.size} pixels of the grey images ({am.seconds:.1f} s); chosen by "
-          f"consensus: {am.name} ({_consensus_text(am)})", file=out_stream)
-    print(str(am.comparison), file=out_stream)
-    print(str(am.fit.report), file=out_stream)
-    if am.alternatives:
-        print(f"materials: the map's diffuse part explains {100 * am.diffuse_fraction:.1f} % "
-              "of the subsample clearly better: every channel's pixels are solved with its "
-              "map or that map's diffuse part, whichever explains more (jaxps.solve_models)",
-              file=out_stream)
+    _print_auto_map(am, "--map auto --per-channel", " of the grey images", robust, out_stream,
+                    "every channel's pixels are solved with its map or that map's diffuse "
+                    "part, whichever explains more")
     print(f"every channel refitted from the grey map ({cm.seconds - am.seconds:.1f} s):",
           file=out_stream)
     for c, f in enumerate(cm.fits):
