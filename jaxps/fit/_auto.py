@@ -219,12 +219,10 @@ def _consensus(sub, lights, comparison: ModelComparison, kwargs, fit_mask) -> di
     solves used), summed over ``fit_mask`` (``None``: every pixel); an unsolved pixel
     scores K."""
     from ..solver._choose import score_solutions
-    from ..solver._observations import default_shadow_threshold
 
     names = list(comparison.fits)
     fits = [comparison.fits[name] for name in names]
-    thr = kwargs.get("shadow_threshold")
-    thr = float(default_shadow_threshold(sub) if thr is None else thr)  # as fit.joint's
+    thr = fits[0].report.extra["shadow_threshold"]  # the fits' inner solves' (one value)
     scores = score_solutions(sub, lights, [f.rmap for f in fits],
                              [f.solve_result for f in fits], shadow_threshold=thr,
                              views=kwargs.get("views"))

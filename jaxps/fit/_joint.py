@@ -424,6 +424,7 @@ def joint(
             ambiguous_fraction=amb,
             n_pixels=n_px,
             n_rows=mobs,
+            shadow_threshold=thr,  # of the inner solves (what scores their solutions)
             time_compile_s=t_compile,
             time_fit_s=t_fit,
             time_final_solve_s=t_final,
