@@ -34,7 +34,10 @@ specular preset (`SCENES`): ``narrow`` (the issue's m = 0.08, F0 = 0.2), ``broad
 (m = 0.15, F0 = 0.5, k_s = 2), ``mixed`` (`MIXED`: a surface of three materials in
 vertical bands, narrow on the left 45 %, matte in the middle 10 %, m = 0.3 with F0 = 0.5 and
 k_s = 0.5 on the right) or ``graded`` (`GRADED`: six equal bands of roughness m = 0.05 to
-0.35, a surface whose shine varies across it; no one fitted map explains it); the bound row
+0.35, a surface whose shine varies across it; no one fitted map explains it), or
+``relief`` (`relief`: a steep height field instead of the sphere, whose bumps shadow their
+neighbours, no occluder cone, lights at zenith 5–50°, m = 0.12, F0 = 0.4; normals near the
+camera axis see the most highlights); the bound row
 of the banded scenes solves each band with its own generating map.
 Errors are over the mask;
 unsolved pixels count as 90°. Times are wall-clock of one call (jaxps: the first call,
@@ -47,6 +50,7 @@ there is one).
     python benchmarks/bench_robust.py --scene broad
     python benchmarks/bench_robust.py --scene mixed --size 256 --lights 96
     python benchmarks/bench_robust.py --scene graded
+    python benchmarks/bench_robust.py --scene relief --lights 96
 """
 
 from __future__ import annotations
@@ -153,6 +157,34 @@ def bumpy_sphere(size: int):
     return height, np.where(mask[..., None], n, 0.0), mask
 
 
+def relief(size: int, seed: int = 1):
+    """A steep relief (the ``relief`` scene): 14 Gaussian bumps and pits of widths
+    0.04–0.12·size and heights 1.5–3 times their width (slopes up to ~60°) on a tilted
+    sinusoid (wavelength size/5), over the square minus a border of size/16. Returns as
+    `bumpy_sphere`; the heights cast shadows over their neighbours."""
+    rng = np.random.default_rng(seed)
+    col, row = np.meshgrid(np.arange(size, dtype=float), np.arange(size, dtype=float))
+    x, y = col, (size - 1) - row
+    z, zx, zy = np.zeros_like(x), np.zeros_like(x), np.zeros_like(x)
+    for _ in range(14):
+        cx, cy = rng.uniform(0.1, 0.9, 2) * size
+        w = rng.uniform(0.04, 0.12) * size
+        a = rng.uniform(1.5, 3.0) * w * rng.choice([1.0, 1.0, -0.6])
+        g = a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * w * w))
+        z, zx, zy = z + g, zx - g * (x - cx) / (w * w), zy - g * (y - cy) / (w * w)
+    lam = size / 5.0
+    amp, kx = 0.25 * lam / (2 * np.pi), 2 * np.pi / lam
+    phase = kx * x + 0.3 * kx * y
+    z = z + amp * np.sin(phase)
+    zx, zy = zx + amp * kx * np.cos(phase), zy + 0.3 * amp * kx * np.cos(phase)
+    n = np.stack([-zx, -zy, np.ones_like(z)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    mask = np.zeros((size, size), bool)
+    b = size // 16
+    mask[b:-b, b:-b] = True
+    return z, np.where(mask[..., None], n, 0.0), mask
+
+
 def albedo_map(size: int) -> np.ndarray:
     """Smooth albedo pattern in [0.3, 0.9] with three flat patches."""
     col, row = np.meshgrid(np.linspace(0, 1, size), np.linspace(0, 1, size))
@@ -182,6 +214,7 @@ def occluder_visibility(size: int, lights: np.ndarray, half_angle: float = 15.0,
 SCENES = {
     "narrow": dict(roughness=0.08, f0=0.2, k_s=1.0),
     "broad": dict(roughness=0.15, f0=0.5, k_s=2.0),
+    "relief": dict(roughness=0.12, f0=0.4, k_s=1.0, geometry="relief"),
 }
 
 
@@ -231,15 +264,21 @@ def render_bands(size: int, k: int, bands=MIXED, *, noise: float = 0.003, seed: 
 
 def render_scene(size: int, k: int, *, noise: float = 0.003, seed: int = 0,
                  roughness: float = 0.08, f0: float = 0.2, k_s: float = 1.0,
-                 occluder_deg: float = 15.0, return_truth: bool = False):
+                 occluder_deg: float = 15.0, geometry: str = "bumpy sphere",
+                 return_truth: bool = False):
     """The stress scene: ``images (K, H, W)`` float32 in [0, 1], ``lights (K, 3)``,
     ``normals (H, W, 3)``, ``mask (H, W)`` and scene statistics; with ``return_truth`` also
     a dict with the generating map ``rmap`` (float32 `CookTorrance`), the noise-free
     ``diffuse (K, H, W)`` part of the images (occluder included) and the noise ``sigma``."""
-    lights = stress_lights(k)
-    height, normals, mask = bumpy_sphere(size)
+    if geometry == "relief":  # its own shadows only, lights down to near the axis
+        lights = stress_lights(k, 5.0, 50.0)
+        height, normals, mask = relief(size)
+        vis = np.ones((k, size, size))
+    else:
+        lights = stress_lights(k)
+        height, normals, mask = bumpy_sphere(size)
+        vis = occluder_visibility(size, lights, occluder_deg)
     imax = 0.6 * albedo_map(size) * mask
-    vis = occluder_visibility(size, lights, occluder_deg)
     with jax.enable_x64(True):
         rmap = rf.CookTorrance(k_d=1.0, k_s=k_s, roughness=roughness, f0=f0)  # float64 fields
         keys = jax.random.split(jax.random.key(seed), k)
@@ -330,8 +369,10 @@ def main(argv=None):
         desc = (f"Cook-Torrance m = {preset['roughness']:g}, F0 = {preset['f0']:g}, "
                 f"k_s = {preset['k_s']:g}")
     npx = int(mask.sum())
-    print(f"stress scene ({args.scene}): bumpy sphere {args.size}², {npx} pixels, "
-          f"{args.lights} lights at zenith 15-47°, {desc}, 16-bit, noise "
+    shape, zenith = (("relief", "5-50") if SCENES.get(args.scene, {}).get("geometry")
+                     == "relief" else ("bumpy sphere", "15-47"))
+    print(f"stress scene ({args.scene}): {shape} {args.size}², {npx} pixels, "
+          f"{args.lights} lights at zenith {zenith}°, {desc}, 16-bit, noise "
           f"{100 * args.noise:g} % (rendered in {time.perf_counter() - t0:.1f} s)")
     print("observations of lit (n·l > 0) pixels: " + ", ".join(
         f"{k} {100 * v:.1f} %" for k, v in stats.items()))

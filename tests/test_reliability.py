@@ -402,19 +402,45 @@ def test_robust_rejects_shadows_and_highlights():
     assert worst < 1.0
 
 
+def test_robust_scale_from_the_inliers_trims_a_broad_highlight():
+    """A Lambertian map on a sphere with a broad Cook-Torrance highlight (m = 0.15, F0 =
+    0.5, k_s = 2; 11 % of the observations above the diffuse part): the reclassification's
+    robust scale comes from the current inliers, so the highlight no longer inflates it
+    and is trimmed away over the passes (measured: mean error 0.79°, a third of the
+    highlight observations kept; with the MAD over every usable observation and two
+    passes, 1.19° and 43 %). The ok pixels stay exact."""
+    s = jaxps.surfaces.sphere(40)
+    lights = np.asarray(jaxps.lights.from_angles(np.tile([10.0, 20.0, 30.0, 40.0, 50.0], 8),
+                                                 np.linspace(0, 360, 40, endpoint=False)))
+    ct = rf.CookTorrance(k_d=1.0, k_s=2.0, roughness=0.15, f0=0.5)
+    images = np.asarray(jaxps.render(s.normals, lights, ct, imax=0.5, mask=s.mask),
+                        np.float32)
+    res = jaxps.solve(images, lights, rf.Lambertian(), mask=s.mask, robust=True)
+    err = np.asarray(jaxps.geometry.angular_error_deg(res.normals, s.normals))[s.mask]
+    diffuse = np.asarray(jaxps.render(s.normals, lights, rf.Lambertian(), imax=0.5,
+                                      mask=s.mask))
+    highlight = (images - diffuse)[:, s.mask] > 0.01
+    kept = np.asarray(res.inliers)[:, s.mask] & highlight
+    assert err.mean() < 1.0
+    assert kept.sum() < 0.38 * highlight.sum()
+    ok = np.asarray(res.ok)[s.mask]
+    assert ok.mean() > 0.4 and err[ok].max() < 0.05
+
+
 def test_robust_inliers_are_the_rule_at_the_returned_solution():
-    """The reclassification repeats until the inliers stop changing (at most
-    ``robust_passes`` times): the MAD rule applied to the residuals at the returned normal
-    and I_max gives back the returned inliers, at every pixel noise-free and at ≥ 98 % of
-    them with 1 % noise (one pass, the default before: 2 and 32 of the 716 pixels
-    differed; two passes: 0 and 7)."""
+    """The reclassification repeats until the inliers settle (at most ``robust_passes``
+    times): the MAD rule (its scale from the returned inliers) applied to the residuals at
+    the returned normal and I_max gives back the returned inliers at ≥ 99 % of the pixels
+    noise-free and ≥ 98 % with 1 % noise (measured: 2 and 13 of the 716 pixels differ, those
+    the last pass solved on the inliers that moved; with one pass, the old default: 2 and
+    32, with the MAD over every usable observation)."""
     from jaxps.solver._robust import RELATIVE_FLOOR, classify
 
     s, lights, rmap, images, _ = _corrupted_lambertian_sphere()
     rng = np.random.default_rng(5)
     noisy = np.maximum(images + 0.01 * rng.standard_normal(images.shape) * s.mask, 0.0)
     m = s.mask
-    for data, need in ((images, 1.0), (noisy.astype(np.float32), 0.98)):
+    for data, need in ((images, 0.99), (noisy.astype(np.float32), 0.98)):
         res = jaxps.solve(data, lights, rmap, mask=m, robust=True)
         obs = data[:, m]
         usable = obs > 1e-3 * data.max()  # the default shadow threshold; nothing saturates
@@ -422,9 +448,11 @@ def test_robust_inliers_are_the_rule_at_the_returned_solution():
         model = np.asarray(jaxps.render(res.normals, lights, rmap, mask=m))[:, m]
         peak = np.where(usable, obs, 0.0).max(axis=0)  # the problem's units: peak 1
         e = (np.asarray(res.imax)[m] * model - obs) / peak
+        inl = np.asarray(res.inliers)[:, m]
         rule = np.asarray(classify(jnp.asarray(e), jnp.asarray(usable), 3.0,
-                                   jnp.full(e.shape[1], RELATIVE_FLOOR, e.dtype), 4))
-        same = np.all(rule == np.asarray(res.inliers)[:, m], axis=0)
+                                   jnp.full(e.shape[1], RELATIVE_FLOOR, e.dtype), 4,
+                                   scale_from=jnp.asarray(inl)))
+        same = np.all(rule == inl, axis=0)
         assert same.mean() >= need, (same.mean(), int((~same).sum()))
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._xla import any_true, row_reduce, scale_pow2
+from .._xla import any_true, count_true, row_reduce, scale_pow2
 from ._cascade import run_pass, solve_phases
 from ._consensus import Judge, shadow_contradiction
 from ._evaluate import model_rows
@@ -30,7 +30,7 @@ from ._multistart import compare, second_starts, whole_chunk
 from ._noise import poor_fit
 from ._options import SolverOptions
 from ._problem import Problem, normal_from_gradient
-from ._robust import RELATIVE_FLOOR, inlier_weights, reclassify, robust_start
+from ._robust import RELATIVE_FLOOR, ROBUST_SETTLED, inlier_weights, reclassify, robust_start
 from ._start import starting_gradients
 from ._status import Status
 from ._uncertainty import uncertainty
@@ -78,7 +78,7 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         jnp.full_like(t, jnp.nan) for t in start_trials)
 
     def body(carry):
-        j, packed, inl, changed, amb, rst = carry
+        j, packed, inl, changed, amb, rst, last = carry
         first = j == 0
         prob = inlier_weights(base, base.sw, inl)
         prev = LMState.unpack(packed)
@@ -95,9 +95,9 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         trials = None if nan is None else tuple(
             jnp.where(first, t, n) for t, n in zip(start_trials, nan))
 
-        def sec(main):  # second starts in pass 0 only
-            sel, sigma = second(main)
-            return sel & first, sigma
+        def sec(main):  # second starts in pass 0 only (the selection is skipped after it)
+            return jax.lax.cond(first, lambda: second(main),
+                                lambda: (jnp.zeros(npx, bool), jnp.zeros(npx, main.p.dtype)))
 
         sec = None if second is None else sec
         # The second starts are solved on every usable observation (the start's inliers
@@ -112,11 +112,17 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
             amb, rst = jnp.where(first, a, amb), jnp.where(first, r, rst)
         # The last pass keeps its inliers (no reclassification: two order statistics and
         # a pass over the lights, ~10 % of a K = 50 robust solve).
+        last = last | (j == opts.robust_passes)
         new_inl = jax.lax.cond(
-            j == opts.robust_passes, lambda: inl,
-            lambda: reclassify(base, base.sw, state, opts.robust_threshold, floor, min_keep))
-        changed = row_reduce(new_inl != inl, jnp.logical_or, False)
-        return j + 1, state.pack(), new_inl, changed, amb, rst
+            last, lambda: inl,
+            lambda: reclassify(base, base.sw, state, opts.robust_threshold, floor, min_keep,
+                               inl))
+        changed = row_reduce(new_inl != inl, jnp.logical_or, False) & active
+        # Settled: the reclassification moved the inliers of at most `ROBUST_SETTLED` of the
+        # pixels (with noise, a few pixels' observations at the threshold flip back and
+        # forth): one more pass solves those on their new inliers, and is the last.
+        last = count_true(changed) <= ROBUST_SETTLED * n_active
+        return j + 1, state.pack(), new_inl, changed, amb, rst, last
 
     def more(carry):
         # Another pass while one is left and the last reclassification changed some
@@ -125,9 +131,11 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         j, changed = carry[0], carry[3]
         return (j <= opts.robust_passes) & ((j == 0) | any_true(changed))
 
+    n_active = count_true(active)
     none = jnp.zeros(npx, bool)
-    _, packed, inl, _, amb, rst = jax.lax.while_loop(
-        more, body, (jnp.zeros((), jnp.int32), start.pack(), inl0, ~none, none, none))
+    _, packed, inl, _, amb, rst, _ = jax.lax.while_loop(
+        more, body, (jnp.zeros((), jnp.int32), start.pack(), inl0, ~none, none, none,
+                     jnp.zeros((), bool)))
     return inlier_weights(base, base.sw, inl), LMState.unpack(packed), amb, rst, inl
 
 

@@ -35,7 +35,7 @@ class SolverOptions:
     irls_passes: int = 3
     robust: bool = False
     robust_threshold: float = 3.0
-    robust_passes: int = 2
+    robust_passes: int = 8
     restart_min_angle_deg: float = 8.0
     refine: bool = True
     differentiable: bool = False
@@ -73,7 +73,7 @@ class SolverOptions:
         robust_scale: float | None = None,
         robust: bool = False,
         robust_threshold: float = 3.0,
-        robust_passes: int = 2,
+        robust_passes: int = 8,
         refine: bool = True,
         differentiable: bool = False,
         max_steps: int = 100,

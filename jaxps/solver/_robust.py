@@ -19,30 +19,45 @@ observation the map explains (a highlight of the map's lobe) stays an inlier:
    come back in 3.
 2. **Solve** on the start's inliers (the usual LM passes and safeguard).
 3. **Reclassify** with the map: the residuals $e_l = I_{\max} R(i_l, n) - I_l$ of *all*
-   usable observations at the solution, the same MAD rule, then solve again from the
-   solution; until a reclassification changes no pixel's inliers, at most
-   ``robust_passes`` (default 2) times (the last pass keeps its inliers, so the
-   result's inliers are the rule's at the solution wherever the loop ended stable).
-   A pixel whose inliers did not change keeps its
+   usable observations at the solution are tested by the same rule, with the robust scale
+   now from the residuals of the current inliers ($\hat\sigma_p = 1.4826\,
+   \mathrm{median}_{l\,\in\,\mathrm{inliers}} |e_l|$, as iteratively trimmed least squares
+   does), then the pixels whose inliers changed are solved again from their solution;
+   until a reclassification moves the inliers of at most ``ROBUST_SETTLED`` (3 %) of the
+   pixels, at most ``robust_passes`` (default 8) times. The pass after a settled
+   reclassification (or the last allowed one) keeps its inliers, so the result's inliers
+   are those its solution was solved on, and the rule's at that solution except where the
+   last pass moved them. A pixel whose inliers did not change keeps its
    solution; one whose inliers changed restarts from it, and converges at that first
    evaluation under the new weights when the LM loop's look-ahead test holds there (the
    next Gauss–Newton step is negligible; ``settle`` of
    `jaxps.solver._lm.levenberg_marquardt`). (Eq. 12, clean, K = 50: the start
    drops the lobe's observations of ~80 % of the pixels and this step takes them back;
-   re-solving those pixels in full cost ~30 % of the robust solve.) A single pass leaves
-   the pixels whose inliers the first reclassification moved classified at a solution
-   they no longer have: on ``benchmarks/bench_robust.py``'s stress scene (Lambertian map,
-   K = 50, 128²) the rule reproduced the returned inliers at 96.7 % of the pixels after
-   one pass and 98.6 % after two, and the mean error went 0.149° → 0.140° (trimmed
-   Lambertian LS: 0.142°); more passes gained ≤ 0.001°.
+   re-solving those pixels in full cost ~30 % of the robust solve.)
+
+   Why the scale from the inliers, and why more passes: a MAD over every usable
+   observation stays inflated by the outliers it should reject. Where a third of a
+   pixel's observations lie in a highlight the map does not explain (a Lambertian map on
+   a broad specular lobe), the cut then stays loose and the highlight keeps pulling the
+   normal. Measured (Lambertian map, `benchmarks/bench_robust.py`, K = 50, 128²): the
+   broad scene 0.813° → 0.542° (trimmed LS 1.967°), the graded one 1.112° → 0.879°, the
+   narrow one 0.140° → 0.138°; a steep relief under 96 lights at zenith 5–50° (2 % of
+   the lit observations in cast shadow, Cook–Torrance m = 0.12): 0.282° → 0.133°
+   (trimmed LS 0.133°), the pixels whose normal is within 20° of the camera axis (the
+   most highlight observations) 0.84° → 0.24°; there the reclassification moved the
+   inliers of 6 130, 3 928, 3 161, 2 346, 1 344, 679, 328 and 209 of the 12 544 pixels in
+   turn. With noise, a few pixels' observations at the threshold flip back and forth
+   (1 % noise, eq. 12, K = 50: ~200 of 16 384 in every pass), hence the settled test.
 
 Cost (K = 50, 16 384 pixels, eq. 12; ``benchmarks/bench_solver.py --robust``): ~3.3–4.2×
 the plain solve — the start (nine least-squares rounds, each one fold over the light
 blocks, and the classification's order statistics: ~25 ms), the solve on the start's
 inliers (the lobe's observations missing, it takes ~60 % more iterations than the plain
-solve from the table start) and each reclassification (~15 ms). The second pass cost +20 %
-noise-free (132 → 159 ms: the reclassification after the first pass still moves a few
-pixels' inliers) and +4 % with 1 % noise (124 → 129 ms).
+solve from the table start) and each reclassification (~15 ms). The passes after the
+first skip the safeguard's selection (no second starts there). Against the MAD over every
+usable observation and two passes (``benchmarks/ab_solver.py --case 50:128 --kwargs
+"robust=True"``, paired): 0.96–1.01× noise-free (one reclassification moves no pixel),
+1.11–1.14× with 1 % noise (one pass more).
 
 The threshold is $c$ = ``robust_threshold`` (default 3) robust standard deviations, two-sided
 (dark-where-lit and bright-where-dim alike), and $\hat\sigma_p$ is never below the floor
@@ -68,6 +83,9 @@ from ._start import adjugate_solution, normal_equation_sums, visible_gradient
 
 #: IRLS rounds of the robust Lambertian start.
 ROBUST_START_PASSES = 8
+#: The reclassification passes stop once one moves the inliers of at most this fraction of
+#: the active pixels (module docs).
+ROBUST_SETTLED = 0.03
 #: The floor of the robust scale relative to the pixel's largest usable value.
 RELATIVE_FLOOR = 1e-3
 
@@ -79,14 +97,17 @@ def residual_rows(problem: Problem, rmap, p, q, s):
     return r * s - problem.rows()
 
 
-def classify(e, usable, threshold, floor, min_keep):
+def classify(e, usable, threshold, floor, min_keep, scale_from=None):
     """Inliers ``(K, N)`` bool among the ``usable (K, N)`` observations of residuals
     ``e (K, N)``: $|e| \\le c \\max(1.4826\\,\\mathrm{MAD}, \\text{floor})$ with
-    ``threshold`` $c$ and ``floor (N,)``, keeping at least ``min_keep`` per pixel (the
+    ``threshold`` $c$ and ``floor (N,)``, the MAD over ``scale_from (K, N)`` (the current
+    inliers; ``None``: the usable observations), keeping at least ``min_keep`` per pixel (the
     smallest residuals; all usable ones if fewer)."""
     a = jnp.abs(e)
     n = row_reduce(usable.astype(jnp.int32), jnp.add, 0)
-    med = order_statistic(a, usable, jnp.maximum((n + 1) // 2, 1))  # the median (upper)
+    scale_from = usable if scale_from is None else scale_from & usable
+    n_s = row_reduce(scale_from.astype(jnp.int32), jnp.add, 0)
+    med = order_statistic(a, scale_from, jnp.maximum((n_s + 1) // 2, 1))  # median (upper)
     cut = threshold * jnp.maximum(1.4826 * med, floor)
     inl = usable & (a <= cut)
     # The smallest residuals kept only where the cut leaves too few: a second order
@@ -154,10 +175,11 @@ def inlier_weights(problem: Problem, base_sw, inl):
     return problem.with_weights(base_sw * problem.blocks(_padded(inl, problem)))
 
 
-def reclassify(problem: Problem, base_sw, state, threshold, floor, min_keep):
+def reclassify(problem: Problem, base_sw, state, threshold, floor, min_keep, inliers):
     """Step 3 of the module docs: the inliers ``(K, N)`` of the map at ``state``'s
-    solution among the observations usable under ``base_sw``."""
+    solution among the observations usable under ``base_sw``, the robust scale from the
+    residuals of the current ``inliers (K, N)``."""
     usable = problem.rows(base_sw) > 0
     p, q, s = jax.lax.stop_gradient((state.p, state.q, state.s))
     e = residual_rows(problem, problem.rmap, p, q, s)
-    return classify(e, usable, threshold, floor, min_keep)
+    return classify(e, usable, threshold, floor, min_keep, scale_from=inliers)

@@ -87,7 +87,7 @@ def solve(
     robust_scale: float | None = None,
     robust: bool = False,
     robust_threshold: float = 3.0,
-    robust_passes: int = 2,
+    robust_passes: int = 8,
     chunk_size: int = 65536,
     refine_steps: int | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -159,8 +159,9 @@ def solve(
     - ``robust``: outlier-aware solving ([`jaxps.solver._robust`]): a trimmed Lambertian
       start, then the map's residuals decide per observation what is an inlier
       (``robust_threshold`` robust standard deviations, default 3; at most
-      ``robust_passes`` reclassifications, default 2, fewer once one changes no pixel's
-      inliers). Cast shadows and highlights the map does not explain
+      ``robust_passes`` reclassifications, default 8, fewer once one moves the inliers of
+      at most 3 % of the pixels; the robust scale of a reclassification is that of the
+      current inliers). Cast shadows and highlights the map does not explain
       are dropped; ``result.inliers (K, *S)`` says which observations were kept.
     - ``chunk_size``: pixels per compiled call; all chunks reuse one compilation.
     - ``refine_steps``: pixels not converged after the first pass continue, compacted: as
