@@ -102,12 +102,12 @@ def auto_solve(images, lights, mask, kwargs, saturation=None):
     single-material scene: then one `jaxps.solve`), robust as the command line's default;
     ``saturation``: ``None`` (the solver finds a clipped plateau itself) or the saturated
     observations (bool, the images' shape), left out of both."""
-    from jaxps.fit import auto_map
+    from jaxps.fit import FIT_ROBUST_OPTIONS, auto_map
 
     fit = auto_map(images, lights, mask=mask, saturation=saturation)
     sat = {} if saturation is None else {"saturation": saturation}
     res = jaxps.solve_models(images, lights, (fit.rmap, *fit.alternatives), mask=mask,
-                             **{"robust": True, **sat, **kwargs})
+                             **{"robust": True, **FIT_ROBUST_OPTIONS, **sat, **kwargs})
     return np.asarray(res.normals), (f"{_solve_note(res, mask)}, {fit.name}, fit "
                                      f"{fit.seconds:.1f} s")
 

@@ -442,12 +442,17 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
                 (("outlier_fraction.npy", (h, w), np.float32),) if robust else ()):
             paths[name], writers[name] = npy(name, shape, dtype)
         sink = ResultBands(writers, (h, w), band, mask, robust, frac_dtype)
+        from .fit import FIT_ROBUST_OPTIONS
+
+        # --map auto: as the fit's inner solves (one compilation)
+        fit_options = FIT_ROBUST_OPTIONS if robust and args.map == "auto" else {}
         progress.begin(npx)
         with mem.stage("solve"):
             try:
                 ps_solve(source, lights, rmap, imax=args.imax, mask=mask, progress=progress,
                          chunk_size=args.chunk_size, robust=robust,
-                         camera=camera if perspective else None, sink=sink, **sat_kw)
+                         camera=camera if perspective else None, sink=sink, **sat_kw,
+                         **fit_options)
             except ValueError as e:
                 raise DataError(args.data, f"cannot solve: {e}",
                                 "check the lights and the images") from None

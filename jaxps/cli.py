@@ -610,6 +610,10 @@ def _cmd_solve(args, job: bool = False) -> int:
     try:
         kw = dict(imax=args.imax, mask=mask, chunk_size=args.chunk_size, robust=robust,
                   camera=camera if perspective else None, distributed=job)
+        if robust and args.map == "auto":  # as the fit's inner solves: one compilation
+            from .fit import FIT_ROBUST_OPTIONS
+
+            kw.update(FIT_ROBUST_OPTIONS)
         if per_channel:
             if sat_colour is not None:
                 kw["saturation"] = sat_colour

@@ -57,6 +57,7 @@ BAD_OPTIONS = [
     (dict(robust="yes"), "robust must be True or False"),
     (dict(robust_threshold=0.5), "robust_threshold"),
     (dict(robust_passes=0), "robust_passes must be an integer >= 1"),
+    (dict(robust_scale_from="all"), "robust_scale_from must be 'inliers' or 'usable'"),
     (dict(backend="gpu"), "backend must be one of"),
     (dict(loss="l1"), "loss must be"),
 ]

@@ -32,6 +32,7 @@ from ._auto import auto_map as auto_map
 from ._auto import auto_map_channels as auto_map_channels
 from ._calibrate import calibrate as calibrate
 from ._calibrate import calibration_loss as calibration_loss
+from ._joint import FIT_ROBUST_OPTIONS as FIT_ROBUST_OPTIONS
 from ._joint import bilevel_loss as bilevel_loss
 from ._joint import joint as joint
 from ._lights import calibrate_lights as calibrate_lights

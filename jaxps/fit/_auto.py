@@ -57,7 +57,7 @@ import numpy as np
 from jaxtyping import ArrayLike
 
 from ._family import as_family_fit, shared_family_map
-from ._joint import fit_chunk_size
+from ._joint import fit_chunk_size, inner_solve_kwargs
 from ._select import ModelComparison, compare_models
 
 __all__ = ["auto_map", "AutoMap", "auto_map_channels", "ChannelMaps", "AUTO_FAMILIES",
@@ -361,8 +361,7 @@ def _diffuse_wins(sub, lights, comparison: ModelComparison, kwargs):
     n = sub.shape[1]
     if diffuse is None:
         return np.zeros(n, bool), 0.0
-    kw = {"robust": kwargs.get("robust", False),
-          "multistart": kwargs.get("inner_multistart", True)}
+    kw = inner_solve_kwargs(kwargs.get("robust", False), kwargs.get("inner_multistart", True))
     if fit_chunk_size(n) is not None:  # the chunk of the fit's own inner solves
         kw["chunk_size"] = fit_chunk_size(n)
     for key in ("imax", "views", "shadow_threshold"):

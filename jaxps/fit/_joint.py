@@ -60,7 +60,7 @@ from ._lm import levenberg_marquardt
 from ._params import Packer, check_start_map
 from ._report import FitReport, FitResult, analyse, make_params
 
-__all__ = ["joint", "bilevel_loss"]
+__all__ = ["joint", "bilevel_loss", "FIT_ROBUST_OPTIONS"]
 
 
 def _prepare(images, lights, imax, mask, shadow_threshold):
@@ -207,6 +207,27 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
     return evaluate
 
 
+#: The robust options of a fit's inner solves: the looser cut of
+#: ``robust_scale_from="usable"`` (the MAD over every usable observation) with two
+#: reclassifications, so that a fit keeps in the observations a better map may come to
+#: explain. With the solver's default (the MAD of the current inliers, up to 8 passes) a
+#: fitted lobe lost its highlights' shoulders. Measured: `auto_map` on a 96-light 16-bit
+#: sphere with a broad lobe, the three families' fits solved at 0.28 / 0.60 / 0.23° instead
+#: of 0.17 / 1.18 / 0.17° (Torrance–Sparrow / Trowbridge–Reitz / Phong). ``jaxps solve
+#: --map auto`` solves with the fitted map under the same options: the fit's compiled
+#: solver serves the image too (a second compilation cost ~10 s cold on a 256² folder).
+FIT_ROBUST_OPTIONS = {"robust_scale_from": "usable", "robust_passes": 2}
+
+
+def inner_solve_kwargs(robust: bool, multistart: bool) -> dict:
+    """The options of a fit's inner solves (shared by `joint` and `auto_map`'s material
+    check, so that both run one compiled solver): robust ones with `FIT_ROBUST_OPTIONS`."""
+    kw = {"multistart": bool(multistart), "robust": bool(robust)}
+    if robust:
+        kw.update(FIT_ROBUST_OPTIONS)
+    return kw
+
+
 def fit_chunk_size(n_pixels: int) -> int | None:
     """The ``chunk_size`` of a fit's inner solves on images of ``n_pixels`` pixels (the
     mask's count does not matter: a fit of the same images on other pixels compiles
@@ -303,7 +324,7 @@ def joint(
         fixed_list = fixed
         gauge = gauge or f"per-pixel I_max (eq. 16); user-fixed: {fixed}"
     packer = Packer(tree0, fixed=fixed_list, transforms=transforms)
-    solve_kw = {"multistart": bool(inner_multistart), "robust": bool(robust)}
+    solve_kw = inner_solve_kwargs(robust, inner_multistart)
     # Of the image's own size, masked pixels included: a refit of the same images on other
     # pixels (auto_map's material check) reuses the compiled inner solver.
     n_fit = fit_chunk_size(int(m.size))

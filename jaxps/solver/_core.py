@@ -116,7 +116,7 @@ def _robust_passes(base: Problem, inl0, start, active, opts, n_iter, refine_step
         new_inl = jax.lax.cond(
             last, lambda: inl,
             lambda: reclassify(base, base.sw, state, opts.robust_threshold, floor, min_keep,
-                               inl))
+                               inl if opts.robust_scale_from == "inliers" else None))
         changed = row_reduce(new_inl != inl, jnp.logical_or, False) & active
         # Settled: the reclassification moved the inliers of at most `ROBUST_SETTLED` of the
         # pixels (with noise, a few pixels' observations at the threshold flip back and

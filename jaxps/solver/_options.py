@@ -36,6 +36,7 @@ class SolverOptions:
     robust: bool = False
     robust_threshold: float = 3.0
     robust_passes: int = 8
+    robust_scale_from: str = "inliers"
     restart_min_angle_deg: float = 8.0
     refine: bool = True
     differentiable: bool = False
@@ -74,6 +75,7 @@ class SolverOptions:
         robust: bool = False,
         robust_threshold: float = 3.0,
         robust_passes: int = 8,
+        robust_scale_from: str = "inliers",
         refine: bool = True,
         differentiable: bool = False,
         max_steps: int = 100,
@@ -96,6 +98,9 @@ class SolverOptions:
                 or robust_passes < 1:
             raise ValueError(f"solve: robust_passes must be an integer >= 1, got "
                              f"{robust_passes!r}")
+        if robust_scale_from not in ("inliers", "usable"):
+            raise ValueError("solve: robust_scale_from must be 'inliers' or 'usable', got "
+                             f"{robust_scale_from!r}")
         if _positive("robust_threshold", robust_threshold) < 1.0:
             raise ValueError("solve: robust_threshold (robust standard deviations) must be "
                              f">= 1, got {robust_threshold!r}")
@@ -117,6 +122,7 @@ class SolverOptions:
             robust=robust,
             robust_threshold=float(robust_threshold),
             robust_passes=int(robust_passes),
+            robust_scale_from=robust_scale_from,
             refine=bool(refine),
             differentiable=bool(differentiable),
             library_max_steps=int(max_steps) if backend != "fused" else 0,

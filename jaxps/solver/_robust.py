@@ -178,7 +178,7 @@ def inlier_weights(problem: Problem, base_sw, inl):
 def reclassify(problem: Problem, base_sw, state, threshold, floor, min_keep, inliers):
     """Step 3 of the module docs: the inliers ``(K, N)`` of the map at ``state``'s
     solution among the observations usable under ``base_sw``, the robust scale from the
-    residuals of the current ``inliers (K, N)``."""
+    residuals of the current ``inliers (K, N)`` (``None``: of every usable observation)."""
     usable = problem.rows(base_sw) > 0
     p, q, s = jax.lax.stop_gradient((state.p, state.q, state.s))
     e = residual_rows(problem, problem.rmap, p, q, s)

@@ -88,6 +88,7 @@ def solve(
     robust: bool = False,
     robust_threshold: float = 3.0,
     robust_passes: int = 8,
+    robust_scale_from: str = "inliers",
     chunk_size: int = 65536,
     refine_steps: int | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -161,7 +162,9 @@ def solve(
       (``robust_threshold`` robust standard deviations, default 3; at most
       ``robust_passes`` reclassifications, default 8, fewer once one moves the inliers of
       at most 3 % of the pixels; the robust scale of a reclassification is that of the
-      current inliers). Cast shadows and highlights the map does not explain
+      current inliers; ``robust_scale_from="usable"``: of every usable observation, the
+      looser cut of the fits in `jaxps.fit`, which keep in the observations a better map
+      may come to explain). Cast shadows and highlights the map does not explain
       are dropped; ``result.inliers (K, *S)`` says which observations were kept.
     - ``chunk_size``: pixels per compiled call; all chunks reuse one compilation.
     - ``refine_steps``: pixels not converged after the first pass continue, compacted: as
@@ -250,7 +253,7 @@ def solve(
         ambiguity_angle_deg=ambiguity_angle_deg, ambiguity_rtol=ambiguity_rtol,
         identifiability_tol=identifiability_tol, loss=loss, robust_scale=robust_scale,
         robust=robust, robust_threshold=robust_threshold, robust_passes=robust_passes,
-        refine=bool(refine_steps), differentiable=traced, max_steps=int(max_steps),
+        robust_scale_from=robust_scale_from, refine=bool(refine_steps), differentiable=traced, max_steps=int(max_steps),
     )
     # The iteration counts are traced (one compilation for any count); cached device
     # scalars outside transformations (creating one is an eager dispatch per call).
