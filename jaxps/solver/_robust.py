@@ -49,6 +49,13 @@ observation the map explains (a highlight of the map's lobe) stays an inlier:
    turn. With noise, a few pixels' observations at the threshold flip back and forth
    (1 % noise, eq. 12, K = 50: ~200 of 16 384 in every pass), hence the settled test.
 
+   ``robust_scale_from="usable"`` keeps the MAD over every usable observation (the looser
+   cut). The map fits use it (`jaxps.fit.FIT_ROBUST_OPTIONS`, with two passes), and so does
+   ``jaxps solve --map auto``'s solve with the fitted map: a fit must keep in the
+   observations a better map may come to explain. With the inlier scale in its inner
+   solves, `auto_map` on a 96-light broad-lobe sphere fitted every family worse
+   (0.17 → 0.28° Torrance–Sparrow, 0.17 → 0.23° Phong).
+
 Cost (K = 50, 16 384 pixels, eq. 12; ``benchmarks/bench_solver.py --robust``): ~3.3–4.2×
 the plain solve — the start (nine least-squares rounds, each one fold over the light
 blocks, and the classification's order statistics: ~25 ms), the solve on the start's
