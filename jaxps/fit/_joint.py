@@ -214,8 +214,9 @@ def _make_eval(packer, lights, clean, m, imax_flat, thr, solve_kw, views=None):
 #: fitted lobe lost its highlights' shoulders. Measured: `auto_map` on a 96-light 16-bit
 #: sphere with a broad lobe, the three families' fits solved at 0.28 / 0.60 / 0.23° instead
 #: of 0.17 / 1.18 / 0.17° (Torrance–Sparrow / Trowbridge–Reitz / Phong). ``jaxps solve
-#: --map auto`` solves with the fitted map under the same options: the fit's compiled
-#: solver serves the image too (a second compilation cost ~10 s cold on a 256² folder).
+#: --map auto`` solves with the fitted map under the same options, as before, so that where
+#: the fit's chunk covers the image (the 128² benchmark scenes) its compiled solver serves
+#: the image too (other options there compiled it a second time: +12 s cold).
 FIT_ROBUST_OPTIONS = {"robust_scale_from": "usable", "robust_passes": 2}
 
 
