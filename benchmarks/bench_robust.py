@@ -39,6 +39,11 @@ k_s = 0.5 on the right) or ``graded`` (`GRADED`: six equal bands of roughness m 
 neighbours, no occluder cone, lights at zenith 5–50°, m = 0.12, F0 = 0.4; normals near the
 camera axis see the most highlights); the bound row
 of the banded scenes solves each band with its own generating map.
+**Calibration errors** (``--light-error-deg``, ``--intensity-error``; `miscalibrated`): the
+scene is rendered with the true lights, and every method (the bound rows too) is handed
+light directions each turned off them by a random angle (RMS ``--light-error-deg``) and
+images multiplied by per-light gains $1 + F\,\mathcal{N}(0, 1)$: what a chrome-sphere
+calibration leaves in real data (DiLiGenT's directions are calibrated to about a degree).
 Errors are over the mask;
 unsolved pixels count as 90°. Times are wall-clock of one call (jaxps: the first call,
 compile included, and for the solve rows a second, warm call; px/s from the warm call where
@@ -51,6 +56,7 @@ there is one).
     python benchmarks/bench_robust.py --scene mixed --size 256 --lights 96
     python benchmarks/bench_robust.py --scene graded
     python benchmarks/bench_robust.py --scene relief --lights 96
+    python benchmarks/bench_robust.py --light-error-deg 0.5 --intensity-error 0.02
 """
 
 from __future__ import annotations
@@ -313,6 +319,30 @@ def render_scene(size: int, k: int, *, noise: float = 0.003, seed: int = 0,
     return images, lights, normals, mask, stats
 
 
+def miscalibrated(lights, error_deg: float, intensity_error: float, seed: int = 7):
+    """What a calibration with errors hands the solver: each light direction turned by a
+    random angle about a random axis perpendicular to it (the angles' RMS
+    ``error_deg``, degrees: a Rayleigh-distributed angle of scale ``error_deg/√2``), and
+    per-light gains ``1 + intensity_error · N(0, 1)`` (floored at 0.5) that multiply the
+    images. Returns ``(lights (K, 3) unit, gains (K,), turned (K,) degrees)``."""
+    rng = np.random.default_rng(seed)
+    lights = np.asarray(lights, np.float64)
+    k = lights.shape[0]
+    # Two tangent directions per light, and a 2-D Gaussian offset in them (radians).
+    helper = np.where(np.abs(lights[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    t1 = np.cross(lights, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(lights, t1)
+    off = rng.standard_normal((k, 2)) * np.deg2rad(error_deg) / np.sqrt(2.0)
+    ang = np.linalg.norm(off, axis=1)
+    axis_dir = (off[:, :1] * t1 + off[:, 1:] * t2) / np.maximum(ang, 1e-300)[:, None]
+    turned = np.cos(ang)[:, None] * lights + np.sin(ang)[:, None] * axis_dir
+    turned /= np.linalg.norm(turned, axis=1, keepdims=True)
+    gains = np.maximum(1.0 + intensity_error * rng.standard_normal(k), 0.5)
+    deg = np.rad2deg(np.arccos(np.clip(np.sum(turned * lights, axis=1), -1.0, 1.0)))
+    return turned.astype(np.asarray(lights).dtype), gains, deg
+
+
 def oracle_lambertian(images, lights, diffuse, sigma):
     """The bound of every Lambertian estimator: least squares on exactly the observations
     that are diffuse within noise (|I - diffuse| < 3 sigma, diffuse > 0), as if an oracle
@@ -345,7 +375,14 @@ def main(argv=None):
     ap.add_argument("--jaxps-kwargs", default="{}",
                     help="JSON dict of extra keyword arguments for every jaxps.solve call")
     ap.add_argument("--no-warm", action="store_true", help="jaxps rows: first call only")
-    ap.add_argument("--write", metavar="DIR", help="also write the scene as a DiLiGenT folder")
+    ap.add_argument("--write", metavar="DIR", help="also write the scene as a DiLiGenT folder "
+                    "(with the miscalibrated lights and images, where asked for)")
+    ap.add_argument("--light-error-deg", type=float, default=0.0, metavar="DEG",
+                    help="calibration error: every method gets light directions each turned "
+                         "by a random angle of this RMS (degrees) off the rendered ones")
+    ap.add_argument("--intensity-error", type=float, default=0.0, metavar="F",
+                    help="calibration error: each image is multiplied by 1 + F·N(0, 1) "
+                         "(a light intensity known to relative RMS error F)")
     args = ap.parse_args(argv)
     kwargs = json.loads(args.jaxps_kwargs)
     names = args.methods or [*BASELINES, *JAXPS_METHODS]
@@ -376,6 +413,13 @@ def main(argv=None):
           f"{100 * args.noise:g} % (rendered in {time.perf_counter() - t0:.1f} s)")
     print("observations of lit (n·l > 0) pixels: " + ", ".join(
         f"{k} {100 * v:.1f} %" for k, v in stats.items()))
+    if args.light_error_deg or args.intensity_error:
+        lights, gains, turned = miscalibrated(lights, args.light_error_deg,
+                                              args.intensity_error, seed=args.seed + 7)
+        images = (images * gains[:, None, None]).astype(images.dtype)
+        print(f"miscalibrated: light directions off by {turned.mean():.2f}° on average "
+              f"(max {turned.max():.2f}°), intensities by a factor "
+              f"{gains.min():.3f}-{gains.max():.3f}")
     if args.write:
         jaxps.io.write_diligent(args.write, images, lights, mask=mask, normals_gt=normals,
                                 normals_mat=True, bit_depth=16)

@@ -407,6 +407,10 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
     check_camera(args, camera)
     colour = stack.ndim == 4
     k, h, w = stack.shape[:3]
+    if args.model_tolerance is None:  # the command's default for this many lights
+        from .cli import default_model_tolerance
+
+        args.model_tolerance = default_model_tolerance(k)
     npx = int(mask.sum()) if mask is not None else h * w
     grey, sat_kw, n_sat = stack.grey(), {}, 0
     if raw is not None:
@@ -451,6 +455,7 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
             try:
                 ps_solve(source, lights, rmap, imax=args.imax, mask=mask, progress=progress,
                          chunk_size=args.chunk_size, robust=robust,
+                         model_tolerance=args.model_tolerance,
                          camera=camera if perspective else None, sink=sink, **sat_kw,
                          **fit_options)
             except ValueError as e:

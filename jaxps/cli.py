@@ -27,6 +27,24 @@ from pathlib import Path
 __all__ = ["main", "build_parser", "EXIT_CODES"]
 
 #: Exit status of ``jaxps`` by meaning.
+#: ``--model-tolerance``'s default with at least `MODEL_TOLERANCE_LIGHTS` lights: the misfit,
+#: relative to a pixel's intensity, that the ok test allows for the calibration of a
+#: measured folder (`jaxps.solver._noise`; the API's default is 0, and so is this one with
+#: fewer lights).
+MODEL_TOLERANCE = 0.01
+#: The fewest lights with which ``--model-tolerance`` defaults to `MODEL_TOLERANCE`. With few
+#: lights a normal can absorb a gross error of one light and leave a small residual:
+#: measured with one light of the rig 60° off in azimuth, noise-free, eq. (12), the worst ok
+#: pixel at tolerance 0.01 was 47.9° wrong with 8 lights, 4.5° with 12, 1.1° with 24,
+#: 0.77° with 48 and 0.32° with 96 (at tolerance 0: none more than 0.1°).
+MODEL_TOLERANCE_LIGHTS = 48
+
+
+def default_model_tolerance(n_lights: int) -> float:
+    """``--model-tolerance``'s default for a folder of ``n_lights`` lights."""
+    return MODEL_TOLERANCE if n_lights >= MODEL_TOLERANCE_LIGHTS else 0.0
+
+
 EXIT_OK = 0
 EXIT_UNEXPECTED = 1
 EXIT_USAGE = 2
@@ -457,6 +475,7 @@ def _solve_settings(args, layout, rmap, robust, camera, perspective, lights, *, 
         "gamma": args.gamma,
         "integrate": args.integrate,
         "robust": robust,
+        "model_tolerance": args.model_tolerance,
         "per_channel_maps": per_channel_maps,
         "camera": None if camera is None else {"K": np.asarray(camera.K).tolist(),
                                                "perspective": bool(perspective)},
@@ -525,6 +544,9 @@ def _cmd_solve(args, job: bool = False) -> int:
         raise UsageError(f"--gamma must be a positive number, got {args.gamma}")
     if args.chunk_size < 1:
         raise UsageError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if args.model_tolerance is not None and not (
+            np.isfinite(args.model_tolerance) and 0 <= args.model_tolerance < 1):
+        raise UsageError(f"--model-tolerance must be in [0, 1), got {args.model_tolerance}")
     rmap = None if args.map == "auto" else _map_from_name(args.map)
     robust = args.robust == "on" or (args.robust == "auto" and args.map == "auto")
     if args.band_rows is not None and args.band_rows < 1:
@@ -561,6 +583,8 @@ def _cmd_solve(args, job: bool = False) -> int:
     colour = images.ndim == 4
     grey = to_grey(images) if colour else images
     k, h, w = grey.shape
+    if args.model_tolerance is None:
+        args.model_tolerance = default_model_tolerance(k)
     npx = int(mask.sum()) if mask is not None else h * w
     # Saturated observations (any channel clipped, found before the intensities were divided
     # out) are dropped by the grey solve and the map fit.
@@ -609,7 +633,8 @@ def _cmd_solve(args, job: bool = False) -> int:
     channel_albedo_pc = None
     try:
         kw = dict(imax=args.imax, mask=mask, chunk_size=args.chunk_size, robust=robust,
-                  camera=camera if perspective else None, distributed=job)
+                  camera=camera if perspective else None, distributed=job,
+                  model_tolerance=args.model_tolerance)
         if robust and args.map == "auto":  # as the fit's inner solves: one compilation
             from .fit import FIT_ROBUST_OPTIONS
 
@@ -984,6 +1009,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--robust", choices=["auto", "on", "off"], default="auto",
                    help="outlier-aware solving (cast shadows, highlights the map does not "
                         "explain): auto = on with --map auto, off with a named map")
+    s.add_argument("--model-tolerance", type=float, default=None, metavar="TAU",
+                   help="relative misfit per observation that the ok test allows on top of "
+                        "the noise, for the calibration's own error (jaxps.solver._noise; "
+                        f"default {MODEL_TOLERANCE:g} with {MODEL_TOLERANCE_LIGHTS} lights or "
+                        "more, else 0: noise alone must explain the residual)")
     s.add_argument("--chunk-size", type=int, default=16384,
                    help="pixels per compiled solver call (progress granularity)")
     s.add_argument("--max-memory", default=None, metavar="SIZE",

@@ -85,3 +85,19 @@ def test_stress_scene_round_trip(tmp_path, capsys):
     res = bd.score(tmp_path / "stressPNG", ["trimmed LS"], {})
     assert res["methods"]["trimmed LS"]["mean"] == pytest.approx(mean_in_memory, abs=0.02)
     assert res["methods"]["trimmed LS"]["mean"] < 2.0
+
+
+def test_miscalibrated_lights_have_the_asked_error():
+    """bench_robust's calibration errors: unit directions whose angles to the true ones have
+    the asked RMS, gains of the asked spread, and none for zero errors."""
+    import bench_robust as br
+
+    lights = np.asarray(br.stress_lights(400), np.float64)
+    turned, gains, deg = br.miscalibrated(lights, 0.5, 0.02, seed=3)
+    assert np.allclose(np.linalg.norm(turned, axis=1), 1.0)
+    angles = np.rad2deg(np.arccos(np.clip(np.sum(turned * lights, axis=1), -1, 1)))
+    assert np.allclose(angles, deg, atol=1e-6)
+    assert np.sqrt(np.mean(deg**2)) == pytest.approx(0.5, rel=0.1)
+    assert np.std(gains) == pytest.approx(0.02, rel=0.15)
+    same, ones, zero = br.miscalibrated(lights, 0.0, 0.0)
+    assert np.allclose(same, lights) and np.all(ones == 1.0) and np.all(zero < 1e-6)

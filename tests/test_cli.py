@@ -125,6 +125,7 @@ def test_help_each_subcommand(capsys, command, words):
         ["nonsense"],
         ["solve", "x", "--map", "bogus", "--out", "y"],
         ["solve", "x", "--map", "lambertian"],
+        ["solve", "x", "--map", "lambertian", "--model-tolerance", "1.5", "--out", "y"],
         ["uniqueness", "--map", "tagare-eq12", "--zenith", "25", "--azimuths", "0", "120"],
         ["uniqueness", "--map", "tagare-eq12", "--zenith", "95", "--azimuths", "0", "120", "240"],
         ["uniqueness", "--map", "lambertian", "--zenith", "20", "30", "--azimuths", "0", "1", "2"],
@@ -165,6 +166,8 @@ def test_solve_roundtrip(solved, scene):
     assert set(counts) <= {"CONVERGED", "MAX_STEPS"}
     assert counts["CONVERGED"] >= 0.99 * mask.sum()
     assert summary["settings"]["map"] == "tagare-eq12"
+    k = len(json.loads((out / "summary.json").read_text())["settings"]["lights"])
+    assert summary["settings"]["model_tolerance"] == cli.default_model_tolerance(k)
     # the map with its values (eq. 12: c = 2.578), not only the arrays' shapes
     assert "roughness=Array(2.578" in summary["settings"]["map_repr"]
     for f in ("depth.npy", "mesh.ply", "status.npy", "error_deg.npy", "normals.png"):

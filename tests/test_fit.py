@@ -192,6 +192,24 @@ def test_joint_recovers_eq12_within_5_percent(joint32):
     assert rep.extra["ambiguous_fraction"] < 0.05
 
 
+def test_joint_holds_what_it_is_told_to_and_fits_the_rest(scene32):
+    """``hold``: the constant b stays exactly at its start (0, its true value) and is
+    reported fixed, beside the automatic gauge; the other parameters are fitted (from the
+    wrong start, within 5 % as in the unheld fit). `jaxps.fit.auto_map` holds b so."""
+    sph, lights, img = scene32
+    start = {**WRONG_START, "rho_bsc": 0.0}
+    res = fit.joint(img, lights, rf.tagare_eq12(**start), imax=1.0, mask=sph.mask,
+                    hold=("rmap.b",), n_starts=1)
+    est = _three_lobed_params(res.rmap)
+    assert est["b"] == 0.0
+    assert res.report.params["rmap.b"].fixed
+    assert not res.report.params["rmap.lobe_terms[0].roughness"].fixed
+    assert "rmap.b" in res.report.gauge
+    err = _rel_err(est, TRUE)
+    assert max(err.values()) < 0.05, err
+    assert fit.AUTO_HOLD == ("rmap.b",)
+
+
 def test_joint_normals_as_accurate_as_with_true_map(scene32, joint32):
     sph, lights, img = scene32
     # The joint fit's final solve (eq. 17, I_max = 1, with the restart safeguard) against

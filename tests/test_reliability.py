@@ -457,6 +457,47 @@ def test_robust_inliers_are_the_rule_at_the_returned_solution():
         assert same.mean() >= need, (same.mean(), int((~same).sum()))
 
 
+def test_model_tolerance_accepts_the_misfit_of_a_calibration_not_a_wrong_map():
+    """A 48-light dome whose directions are known to ~0.5° and intensities to 2 % (as real
+    calibrations are), eq. (12), 0.3 % noise: with the default ``model_tolerance=0`` the
+    residual the calibration leaves fails the noise-only test at about a third of the
+    pixels (measured: 72 % ok, the worst ok 1.15°), with 0.01 every pixel is ok and none
+    worse; a wrong map (Lambertian, or c = 2 for 2.578) still fails it at most pixels
+    (measured 28 % and 25 % ok). A new tolerance does not recompile (a traced value)."""
+    from jaxps.solver import _core
+
+    rng = np.random.default_rng(0)
+    s = jaxps.surfaces.sphere(32)
+    lights = np.asarray(jaxps.lights.dome(48, 50.0))
+    rmap = rf.tagare_eq12()
+    images = np.asarray(jaxps.render(s.normals, lights, rmap, imax=1.0, mask=s.mask))
+    images = np.maximum(images + 0.003 * rng.standard_normal(images.shape), 0.0)
+    off = rng.standard_normal(lights.shape) * np.deg2rad(0.35)
+    given = lights + off - np.sum(off * lights, 1, keepdims=True) * lights
+    given /= np.linalg.norm(given, axis=1, keepdims=True)
+    images = (images * (1.0 + 0.02 * rng.standard_normal(len(lights)))[:, None, None])
+    images = images.astype(np.float32)
+
+    def ok_and_worst(m, tol):
+        res = jaxps.solve(images, given, m, mask=s.mask, model_tolerance=tol)
+        ok = np.asarray(res.ok)[s.mask]
+        n = np.asarray(res.normals)[s.mask]
+        err = np.degrees(np.arccos(np.clip(np.sum(n * s.normals[s.mask], -1), -1, 1)))
+        return ok.mean(), err[ok].max()
+
+    ok0, worst0 = ok_and_worst(rmap, 0.0)
+    traces = _core.TRACE_COUNT
+    ok1, worst1 = ok_and_worst(rmap, 0.01)
+    assert _core.TRACE_COUNT == traces
+    assert ok0 < 0.85 and ok1 > 0.99, (ok0, ok1)
+    assert worst1 < 1.5 and worst1 <= worst0 + 0.2, (worst0, worst1)
+    assert ok_and_worst(rf.Lambertian(), 0.01)[0] < 0.5
+    assert ok_and_worst(rf.tagare_eq12(c=2.0), 0.01)[0] < 0.5
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="model_tolerance"):
+            jaxps.solve(images, given, rmap, mask=s.mask, model_tolerance=bad)
+
+
 def test_sharp_lobes_under_a_dome_no_ok_pixel_off_by_more_than_0_1_degree():
     """Eq. (12)-style maps with roughness c = 10, 25, 50 under a 96-light dome, noise-free:
     the local minima near the highlights are not reported ok (one compilation: the

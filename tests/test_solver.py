@@ -353,8 +353,8 @@ def test_traced_solver_size_does_not_grow_with_the_lights():
         jaxpr = jax.make_jaxpr(
             lambda im: _dispatch._chunk(rmap, lights, im, jnp.ones(256, bool), None,
                                         jnp.float32(1e-3), jnp.float32(jnp.inf),
-                                        jnp.float32(jnp.inf), jnp.int32(12), jnp.int32(36),
-                                        opts, 3)
+                                        jnp.float32(jnp.inf), jnp.float32(0.0), jnp.int32(12),
+                                        jnp.int32(36), opts, 3)
         )(images)
         return _count_equations(jaxpr.jaxpr)
 

@@ -26,6 +26,7 @@ Every fit returns a [`FitResult`][jaxps.fit.FitResult] with ``.rmap`` (a map lik
 
 from ._auto import AUTO_FAMILIES as AUTO_FAMILIES
 from ._auto import AUTO_FTOL as AUTO_FTOL
+from ._auto import AUTO_HOLD as AUTO_HOLD
 from ._auto import AutoMap as AutoMap
 from ._auto import ChannelMaps as ChannelMaps
 from ._auto import auto_map as auto_map

@@ -36,6 +36,17 @@ benchmarks):
    on the single-material stress scenes the diffuse part wins clearly at ≤ 0.1 % of the
    pixels, and nothing changes.
 
+**The constant b** of eq. (14) (`AUTO_HOLD`) is held at 0, not fitted. It is weakly
+identified, and it absorbs the errors of a calibration: when the light intensities are
+known only to about 2 % (per-light gains 1 + 0.02·N(0, 1), `benchmarks/bench_robust.py
+--intensity-error 0.02`), the fit of the broad scene (K = 50) put b at 0.007 and so lifted
+every predicted intensity near the terminator. Every normal was off: mean error 0.78°,
+median 0.80°, 0.89° at zenith 45–90° where no highlight falls, against 0.146° with exact
+intensities; with b = 0 in the same fitted map 0.39°. Held at 0 (with directions 0.4° off
+as well): 0.757° → 0.390° (median 0.773° → 0.329°); on the exactly calibrated scenes
+unchanged within 0.003° (narrow 0.139 → 0.137°, broad 0.146 → 0.145°, relief 0.087 →
+0.090°). A surface with a real backscatter term can still have it fitted: ``hold=()``.
+
 The three forescatter families are fitted as one map type whose lobe's profile is chosen by
 a traced field ([`jaxps.fit._family`]), so their inner solves, start tables and outer
 Jacobians compile once instead of three times (cold, K = 96: see that module); the results
@@ -61,10 +72,14 @@ from ._joint import fit_chunk_size, inner_solve_kwargs
 from ._select import ModelComparison, compare_models
 
 __all__ = ["auto_map", "AutoMap", "auto_map_channels", "ChannelMaps", "AUTO_FAMILIES",
-           "AUTO_FTOL", "sample_pixels"]
+           "AUTO_FTOL", "AUTO_HOLD", "sample_pixels"]
 
 #: The families tried by default (names of `jaxps.reflectance.by_name`).
 AUTO_FAMILIES = ("torrance-sparrow", "trowbridge-reitz", "phong")
+
+#: The parameters `auto_map` holds at their start values (``joint(hold=...)``; pass
+#: ``hold=()`` to fit them): the constant $b$ of eq. (14), 0 (module docs, *The constant b*).
+AUTO_HOLD = ("rmap.b",)
 
 #: Relative loss decrease at which each family's outer fit stops (``joint(ftol=...)``): the
 #: robust inner solves make the outer loss rough at ~1e-3 of its value (they stop at their
@@ -235,7 +250,7 @@ def _consensus(sub, lights, comparison: ModelComparison, kwargs, fit_mask) -> di
 def _joint_kwargs(robust, imax, views, n_total, sel, fit_kwargs) -> dict:
     """The keyword arguments of the fits' [`joint`][jaxps.fit.joint] calls on the subsample
     ``sel`` of ``n_total`` pixels (``views`` given for all of them, or ``None``)."""
-    kwargs = dict(n_starts=1, robust=robust, ftol=AUTO_FTOL)
+    kwargs = dict(n_starts=1, robust=robust, ftol=AUTO_FTOL, hold=AUTO_HOLD)
     kwargs.update(fit_kwargs)
     if imax is not None:
         kwargs["imax"] = imax

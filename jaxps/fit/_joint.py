@@ -255,6 +255,7 @@ def joint(
     imax: ArrayLike | float | None = None,
     mask: ArrayLike | None = None,
     fixed=None,
+    hold=(),
     transforms: dict[str, str] | None = None,
     n_starts: int = 2,
     starts: list | None = None,
@@ -281,6 +282,9 @@ def joint(
     - ``mask``: boolean ``(H, W)`` pixels to use (default: all).
     - ``fixed``, ``transforms``: as in [`calibrate`][jaxps.fit.calibrate] (``fixed`` replaces
       the automatic gauge).
+    - ``hold``: leaf names held at their start values *besides* the gauge (or ``fixed``),
+      e.g. ``("rmap.b",)``: the constant of eq. (14) (`jaxps.fit.auto_map` holds it at 0,
+      see `jaxps.fit.AUTO_HOLD`).
     - ``n_starts``: outer fits from ``rmap0`` and ``n_starts − 1`` deterministic perturbations
       of it (±0.5 in the unconstrained coordinates); or ``starts``: a list of start maps.
       The best loss is kept; disagreeing starts with equal loss make the verdict "not unique".
@@ -324,6 +328,9 @@ def joint(
     else:
         fixed_list = fixed
         gauge = gauge or f"per-pixel I_max (eq. 16); user-fixed: {fixed}"
+    if hold:
+        fixed_list = list(fixed_list) + [h for h in hold if h not in fixed_list]
+        gauge = f"{gauge}; held at the start: {', '.join(hold)}"
     packer = Packer(tree0, fixed=fixed_list, transforms=transforms)
     solve_kw = inner_solve_kwargs(robust, inner_multistart)
     # Of the image's own size, masked pixels included: a refit of the same images on other

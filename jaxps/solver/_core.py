@@ -158,15 +158,17 @@ def _contradicts_shadows(problem: Problem, solution, tested):
 
 
 def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: SolverOptions,
-               table=None, expo=None, noise_img=None, min_lights=3):
+               table=None, expo=None, noise_img=None, min_lights=3, model_tol=None):
     """Solve the ``N`` pixels of ``problem`` (``active (N,)`` those to solve, ``n_used (N,)``
     their usable observations; ``n_iter``, ``refine_steps`` traced int32; ``table`` the
     start's inverse-Lambertian table when built outside, else None; ``expo (N,)`` int32: the
     problem's images were divided by ``2^expo`` (None: 0); ``noise_img`` the image
-    noise estimate in the images' units (None: none)). Returns a dict of ``(N,)`` outputs,
-    zero where not active: ``normals (N, 3)``, ``imax``, ``status``, ``residual``,
-    ``iterations``, ``normal_std_deg``, ``imax_std``, ``identifiability``, ``restarted``,
-    ``n_inliers``, and with ``robust`` ``inliers (N, K)``."""
+    noise estimate in the images' units (None: none); ``model_tol`` the goodness-of-fit
+    test's model tolerance, a traced scalar (None: 0; `jaxps.solver._noise`)). Returns a
+    dict of ``(N,)`` outputs, zero where not active: ``normals (N, 3)``, ``imax``,
+    ``status``, ``residual``, ``iterations``, ``normal_std_deg``, ``imax_std``,
+    ``identifiability``, ``restarted``, ``n_inliers``, and with ``robust``
+    ``inliers (N, K)``."""
     global TRACE_COUNT
     TRACE_COUNT += 1
     npx = problem.n_pixels
@@ -243,7 +245,8 @@ def solve_core(problem: Problem, active, n_used, n_iter, refine_steps, opts: Sol
         contradicts = _contradicts_shadows(base_problem, jax.lax.stop_gradient((p, q, s)),
                                            unverified & active)
     poor, _ = poor_fit(jax.lax.stop_gradient(state.cost), n_in - d, problem.n_obs,
-                       problem.brightness, expo, converged, noise_img, opts.noise_std, dtype)
+                       problem.brightness, expo, converged, noise_img, opts.noise_std, dtype,
+                       0.0 if model_tol is None else jnp.asarray(model_tol, dtype))
     status = jnp.where(state.done, int(Status.CONVERGED), int(Status.MAX_STEPS))
     status = jnp.where(poor | (contradicts & state.done), int(Status.POOR_FIT), status)
     # Exactly as many observations as unknowns (eq. 16: three lit lights of a rig of more):

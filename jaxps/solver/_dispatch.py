@@ -114,11 +114,12 @@ def bucket_size(n: int, chunk_size: int) -> int:
     return int(min(b, chunk_size))
 
 
-def _chunk(rmap, lights, images, mask, imax, threshold, saturation, noise_img, n_iter,
-           refine_steps, opts, min_lights, table=None, views=None):
+def _chunk(rmap, lights, images, mask, imax, threshold, saturation, noise_img, model_tol,
+           n_iter, refine_steps, opts, min_lights, table=None, views=None):
     """One chunk: ``images (K, C)``, ``mask (C,)``, ``imax (C,)`` or ``None`` → the per-pixel
     outputs (`OUTPUT_FIELDS`), observations included; ``noise_img`` the image noise
-    estimate (`jaxps.solver._noise.image_noise`, ``inf``: none); ``table`` the start's
+    estimate (`jaxps.solver._noise.image_noise`, ``inf``: none); ``model_tol`` the ok
+    test's model tolerance (a traced scalar, `jaxps.solver._noise`); ``table`` the start's
     table when built outside (`jaxps.solver._start.host_table`); ``views (3, C)`` the
     per-pixel view vectors of a perspective camera, or ``None`` (camera issue 15).
 
@@ -132,7 +133,7 @@ def _chunk(rmap, lights, images, mask, imax, threshold, saturation, noise_img, n
     imax_s = None if imax is None else _xla.scale_pow2(imax, -expo)
     problem = Problem.build(rmap, lights, clean, sw, imax_s, views)
     out = solve_core(problem, active, n_used, n_iter, refine_steps, opts, table, expo, noise_img,
-                     min_lights)
+                     min_lights, model_tol)
     out["status"] = jnp.where(active, out["status"], status0).astype(jnp.int8)
     out["n_used"] = n_used
     return out
@@ -159,27 +160,29 @@ def _compiled_chunk(rmap, dtype):
 
 @eqx.filter_jit
 def _whole(rmap, lights, images, mask, imax, threshold, saturation, n_iter, refine_steps,
-           opts, min_lights, shape, backend, views=None):
+           opts, min_lights, shape, backend, views=None, model_tol=0.0):
     peak, n_peak, n_valid = image_peak(images)
     if threshold is None:
         threshold = SHADOW_FRACTION * peak
     if isinstance(saturation, str):  # "auto"
         saturation = auto_saturation(peak, n_peak, n_valid, images.shape[0])
     out = _chunk(rmap, lights, images, mask, imax, threshold, saturation,
-                 jnp.asarray(jnp.inf, images.dtype), n_iter, refine_steps, opts, min_lights,
-                 views=views)
+                 jnp.asarray(jnp.inf, images.dtype), jnp.asarray(model_tol, images.dtype),
+                 n_iter, refine_steps, opts, min_lights, views=views)
     return assemble(out, shape, backend, imax is not None)
 
 
 def solve_traced(rmap, lights, images, mask, imax, threshold, saturation, n_iter,
-                 refine_steps, opts, min_lights, shape, backend, views=None) -> SolveResult:
+                 refine_steps, opts, min_lights, shape, backend, views=None,
+                 model_tol: float = 0.0) -> SolveResult:
     """All pixels in one call (under an outer transformation, or for an empty image);
-    ``views (3, N)`` per-pixel view vectors or ``None``."""
+    ``views (3, N)`` per-pixel view vectors or ``None``; ``model_tol`` the ok test's model
+    tolerance (traced)."""
     sat = saturation if isinstance(saturation, str) else \
         jnp.asarray(jnp.inf if saturation is None else saturation, images.dtype)
     thr = None if threshold is None else jnp.asarray(threshold, images.dtype)
     return _whole(rmap, lights, images, mask, imax, thr, sat, n_iter, refine_steps, opts,
-                  min_lights, tuple(shape), backend, views)
+                  min_lights, tuple(shape), backend, views, jnp.asarray(model_tol, images.dtype))
 
 
 def _pixel_sharding(devices, distributed):
@@ -232,7 +235,7 @@ def image_levels(images, shape, mask, threshold, saturation, noise_std, dtype):
 def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_iter,
                   refine_steps, opts, min_lights, shape, backend, chunk_size, progress,
                   devices, dtype, views=None, distributed=False,
-                  sink=None) -> SolveResult | None:
+                  sink=None, model_tol: float = 0.0) -> SolveResult | None:
     """Concrete inputs: the pixels in ``mask`` in chunks of `bucket_size` (host gathers,
     one compiled function, outputs written in place); with ``distributed``, this process's
     run of the chunks, then the outputs of all processes gathered
@@ -241,6 +244,7 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
     ``images``: ``(K, N)`` NumPy array (any dtype; converted per chunk to ``dtype``), or an
     `AbstractPixelSource` (`jaxps.solver._stream`: the same chunks, gathered from it);
     ``mask``: ``(N,)`` bool NumPy array or ``None``; ``imax``: ``(N,)`` or ``None``;
+    ``model_tol``: the ok test's model tolerance (`jaxps.solver._noise`; a traced value).
     ``views``: ``(N, 3)`` NumPy per-pixel view vectors (a perspective camera) or ``None``,
     gathered per chunk like the images (padding pixels: the axis). With an `AbstractSink`
     ``sink`` each chunk's outputs go to it (host arrays) and nothing is returned."""
@@ -271,6 +275,7 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
     if sharding is None and n_proc == 1:  # a warm process loads it without tracing
         fn = functools.partial(stored_call, "chunk", fn, _chunk, copts)
     lights = jnp.asarray(lights, dtype)
+    tol = jnp.asarray(model_tol, dtype)
     # The start's table depends on the map and the lights only: built once per solve.
     table = jnp.asarray(host_table(rmap, lights, dtype)) if uses_table(rmap, opts.init) else None
     me = jax.process_index() if n_proc > 1 else 0
@@ -308,8 +313,8 @@ def solve_chunked(rmap, lights, images, mask, imax, threshold, saturation, n_ite
             if vw_c is not None:
                 vw_c = jax.device_put(vw_c, jax.sharding.NamedSharding(
                     sharding.mesh, jax.sharding.PartitionSpec(None, "px")))
-        res = fn(rmap, lights, *args, thr, sat, noise, n_iter, refine_steps, opts, min_lights,
-                 table, vw_c)
+        res = fn(rmap, lights, *args, thr, sat, noise, tol, n_iter, refine_steps, opts,
+                 min_lights, table, vw_c)
         if sink is not None:
             if pending is not None:
                 _hand_over(sink, *pending)

@@ -10,11 +10,29 @@ with $\alpha = 10^{-6}$ (Wilson–Hilferty quantile) and a margin $\kappa = 4$ (
 the noise's extreme). Pixels with $\nu < 1$ (exactly as many observations as unknowns) fit
 any data and are not tested. The expected noise of a pixel is
 
-$$\sigma_p^2 = \max(\hat\sigma^2 \max(1, \bar I_p / \langle \bar I \rangle),\ (\epsilon_f I_p^{max})^2),$$
+$$\sigma_p^2 = \max(\hat\sigma^2 \max(1, \bar I_p / \langle \bar I \rangle)
+  + (\tau \bar I_p)^2,\ (\epsilon_f I_p^{max})^2),$$
 
 with $\hat\sigma$ the solve's noise level, a shot-noise allowance for pixels brighter than
-the mean, and a float floor ($\epsilon_f$ = `float_floor`: 10⁻⁵ in float32, 10⁻¹¹ in
-float64, relative to the pixel's largest used value) for noise-free data.
+the mean ($\bar I_p$: the RMS of the pixel's used observations), the model tolerance
+$\tau$ (``model_tolerance``, default 0: see below), and a float floor
+($\epsilon_f$ = `float_floor`: 10⁻⁵ in float32, 10⁻¹¹ in float64, relative to the pixel's
+largest used value) for noise-free data.
+
+**Model tolerance** $\tau$. With $\tau = 0$ the test asks that noise alone explain the
+residual, so a wrong map or a wrong light makes the pixel ``POOR_FIT``. Real data are never
+calibrated exactly, and with many lights the small misfit that calibration leaves is
+itself far beyond the noise: rendered with the relief scene of ``bench_robust.py`` (96
+lights, 0.3 % noise) and solved with light directions 0.4° off on average and intensities
+known to 2 %, the generating map itself had 42 % of the pixels ok (their mean error 0.26°,
+the others' 0.21°), the Lambertian robust solve 43 %; with $\tau = 0.01$ (a misfit of 1 %
+of the pixel's intensity allowed per observation) 100 % and 99.4 % (worst ok pixel 0.89°
+with the generating map); on the correctly calibrated render every pixel was ok with
+either value. Set it to the relative accuracy of the calibration (about 0.01 for real
+data). With few lights it hides more: a normal can absorb one grossly wrong light and leave
+a residual within it (one light of 8 turned 60°, noise-free: ok pixels 48° wrong at
+τ = 0.01; with 48 lights 0.77°). So `jaxps solve --model-tolerance` defaults to 0.01 only
+from 48 lights on (`jaxps.cli.MODEL_TOLERANCE_LIGHTS`).
 
 **Noise level** $\hat\sigma$: ``noise_std`` when given, else the smaller of two estimates
 that noise bounds from below:
@@ -113,7 +131,8 @@ def _lower_quantile(values, where, q):
     return nth_smallest(values, where, rank)
 
 
-def poor_fit(cost, dof, n_obs, brightness, expo, candidates, noise_img, noise_std, dtype):
+def poor_fit(cost, dof, n_obs, brightness, expo, candidates, noise_img, noise_std, dtype,
+             model_tolerance: float = 0.0):
     """``(poor, sigma_hat)``: which pixels fail the χ² test (module docs) and the noise
     level used (in the images' units).
 
@@ -122,7 +141,8 @@ def poor_fit(cost, dof, n_obs, brightness, expo, candidates, noise_img, noise_st
     and sum of squares of the used (scaled) observations; ``candidates (N,)`` bool the
     converged pixels tested and used for the fit-based estimate; ``noise_img`` the image
     estimate (images' units, ``inf`` when none), ``noise_std`` the user's value or
-    ``None``. Everything is computed relative to the mean power-of-two scale of the tested
+    ``None``; ``model_tolerance`` the relative model error τ allowed (module docs).
+    Everything is computed relative to the mean power-of-two scale of the tested
     pixels, so that no square of an intensity is formed (any finite scale, float32
     included)."""
     tested = candidates & (dof >= 1)
@@ -151,7 +171,9 @@ def poor_fit(cost, dof, n_obs, brightness, expo, candidates, noise_img, noise_st
     rms_med = jnp.sum(jnp.where(tested, rms, 0.0)) / n_t
     shot = jnp.maximum(1.0, rms / jnp.maximum(rms_med, jnp.finfo(dtype).tiny))
     floor = float_floor(dtype) * rel
-    expected = jnp.maximum(sigma2 * shot, floor * floor)
+    # The model's own error (calibration): a residual of `model_tolerance` times the
+    # pixel's RMS intensity per observation, on top of the noise.
+    expected = jnp.maximum(sigma2 * shot + (model_tolerance * rms) ** 2, floor * floor)
     limit = MARGIN * nu * chi2_quantile_ratio(nu, ALPHA_Z)
     poor = tested & (2.0 * c_rel > limit * expected)
     sigma_hat = scale_pow2(jnp.sqrt(jnp.where(jnp.isfinite(sigma2), sigma2, 0.0)), e_ref)

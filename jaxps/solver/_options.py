@@ -132,6 +132,17 @@ class SolverOptions:
         )
 
 
+def model_tolerance(v) -> float:
+    """The validated ``model_tolerance`` of [`jaxps.solve`][] (a traced value of the compiled
+    solver, not an option: a new value does not recompile). **Raises** ``ValueError``
+    unless ``0 <= v < 1``."""
+    f = _non_negative("model_tolerance", v)
+    if f >= 1.0:
+        raise ValueError("solve: model_tolerance (a relative misfit, e.g. 0.01) must be < 1, "
+                         f"got {v!r}")
+    return f
+
+
 def _number(name, v) -> float:
     try:
         f = float(v)

@@ -52,6 +52,7 @@ from jaxtyping import ArrayLike, Bool, Float
 from ..camera import Camera
 from ..lights import is_concrete, validate
 from ..reflectance import AbstractReflectanceMap
+from . import _options
 from . import _validate as valid
 from ._dispatch import solve_chunked, solve_traced
 from ._observations import mark_saturated
@@ -77,6 +78,7 @@ def solve(
     saturation: float | str | Bool[ArrayLike, "K *S"] | None = "auto",
     min_lights: int = 3,
     noise_std: float | None = None,
+    model_tolerance: float = 0.0,
     max_rotation: float = 0.2,
     xtol: float | None = None,
     xtol_std: float | None = None,
@@ -138,6 +140,9 @@ def solve(
       grey show no plateau: ``Dataset.saturated`` of `jaxps.io.load_diligent`; in memory).
     - ``min_lights``: usable observations needed per pixel (≥ 3).
     - ``noise_std``: known noise level for the uncertainty (default: from the residual).
+    - ``model_tolerance``: the misfit $\tau$, relative to the intensity, that the ok test
+      allows besides the noise (default 0); ~0.01 for real calibrations with many lights
+      ([`jaxps.solver._noise`]). Traced: a new value does not recompile.
     - ``max_rotation``: LM step limit, radians of normal rotation per iteration.
     - ``xtol``: convergence when a step rotates the normal by less than this (radians;
       default 1e-4 in float32, i.e. 0.006°, 1e-10 in float64). Near the solution LM
@@ -259,6 +264,7 @@ def solve(
     # scalars outside transformations (creating one is an eager dispatch per call).
     as_int32 = jnp.int32 if traced else _int32_scalar
     n_iter, n_refine = as_int32(int(max_steps)), as_int32(int(refine_steps))
+    tol = _options.model_tolerance(model_tolerance)
     k = lights.shape[0]
     if traced and distributed:
         raise ValueError("solve: distributed=True needs concrete inputs (not under jit, grad "
@@ -277,13 +283,13 @@ def solve(
         mask_arr = jnp.ones(images_kn.shape[1], bool) if mask_flat is None else mask_flat
         return solve_traced(rmap, lights, images_kn, mask_arr, imax_flat, thr, sat, n_iter,
                             n_refine, opts, int(min_lights), shape, backend,
-                            None if views is None else jnp.asarray(views).T)
+                            None if views is None else jnp.asarray(views).T, model_tol=tol)
     host = images if source else np.asarray(images).reshape(k, -1)
     return solve_chunked(
         rmap, lights, host, None if mask_flat is None else np.asarray(mask_flat),
         None if imax_flat is None else np.asarray(imax_flat), thr, sat, n_iter, n_refine, opts,
         int(min_lights), shape, backend, chunk_size, progress, devices, dtype,
-        None if views is None else np.asarray(views), distributed, sink,
+        None if views is None else np.asarray(views), distributed, sink, model_tol=tol,
     )
 
 

@@ -55,8 +55,9 @@ _MESSAGES = {
         "converged, but the residual is far above what the noise explains (chi-square test, "
         "see jaxps.solver._noise): the map, the lights, imax or the data do not fit this "
         "pixel (clipped or shadowed observations, a wrong light, a local minimum); the "
-        "normal is returned but not trustworthy. Try robust=True, saturation=, or check "
-        "the lights and the map"
+        "normal is returned but not trustworthy. Try robust=True, saturation=, "
+        "model_tolerance= (the misfit a calibration of real data leaves), or check the "
+        "lights and the map"
     ),
 }
 
