@@ -407,10 +407,6 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
     check_camera(args, camera)
     colour = stack.ndim == 4
     k, h, w = stack.shape[:3]
-    if args.model_tolerance is None:  # the command's default for this many lights
-        from .cli import default_model_tolerance
-
-        args.model_tolerance = default_model_tolerance(k)
     npx = int(mask.sum()) if mask is not None else h * w
     grey, sat_kw, n_sat = stack.grey(), {}, 0
     if raw is not None:
@@ -446,18 +442,14 @@ def _run(args, plan, rmap, robust, t_start, load_folder, check_camera, auto_map,
                 (("outlier_fraction.npy", (h, w), np.float32),) if robust else ()):
             paths[name], writers[name] = npy(name, shape, dtype)
         sink = ResultBands(writers, (h, w), band, mask, robust, frac_dtype)
-        from .fit import FIT_ROBUST_OPTIONS
-
-        # --map auto: as the fit's inner solves (one compilation)
-        fit_options = FIT_ROBUST_OPTIONS if robust and args.map == "auto" else {}
+        from .cli import solve_options
         progress.begin(npx)
         with mem.stage("solve"):
             try:
                 ps_solve(source, lights, rmap, imax=args.imax, mask=mask, progress=progress,
                          chunk_size=args.chunk_size, robust=robust,
-                         model_tolerance=args.model_tolerance,
                          camera=camera if perspective else None, sink=sink, **sat_kw,
-                         **fit_options)
+                         **solve_options(args, robust, k))
             except ValueError as e:
                 raise DataError(args.data, f"cannot solve: {e}",
                                 "check the lights and the images") from None

@@ -26,7 +26,6 @@ from pathlib import Path
 
 __all__ = ["main", "build_parser", "EXIT_CODES"]
 
-#: Exit status of ``jaxps`` by meaning.
 #: ``--model-tolerance``'s default with at least `MODEL_TOLERANCE_LIGHTS` lights: the misfit,
 #: relative to a pixel's intensity, that the ok test allows for the calibration of a
 #: measured folder (`jaxps.solver._noise`; the API's default is 0, and so is this one with
@@ -45,6 +44,23 @@ def default_model_tolerance(n_lights: int) -> float:
     return MODEL_TOLERANCE if n_lights >= MODEL_TOLERANCE_LIGHTS else 0.0
 
 
+def solve_options(args, robust: bool, n_lights: int) -> dict:
+    """The `jaxps.solve` options ``jaxps solve`` adds for a folder of ``n_lights`` lights,
+    in memory or by row bands: the model tolerance (``--model-tolerance``, else
+    `default_model_tolerance`, written back to ``args`` for ``summary.json``) and, for a
+    robust ``--map auto``, the fits' inner options (`jaxps.fit.FIT_ROBUST_OPTIONS`: the
+    fit's compiled solver serves the image too)."""
+    if args.model_tolerance is None:
+        args.model_tolerance = default_model_tolerance(n_lights)
+    options = {"model_tolerance": args.model_tolerance}
+    if robust and args.map == "auto":
+        from .fit import FIT_ROBUST_OPTIONS
+
+        options.update(FIT_ROBUST_OPTIONS)
+    return options
+
+
+#: Exit status of ``jaxps`` by meaning.
 EXIT_OK = 0
 EXIT_UNEXPECTED = 1
 EXIT_USAGE = 2
@@ -583,8 +599,6 @@ def _cmd_solve(args, job: bool = False) -> int:
     colour = images.ndim == 4
     grey = to_grey(images) if colour else images
     k, h, w = grey.shape
-    if args.model_tolerance is None:
-        args.model_tolerance = default_model_tolerance(k)
     npx = int(mask.sum()) if mask is not None else h * w
     # Saturated observations (any channel clipped, found before the intensities were divided
     # out) are dropped by the grey solve and the map fit.
@@ -634,11 +648,7 @@ def _cmd_solve(args, job: bool = False) -> int:
     try:
         kw = dict(imax=args.imax, mask=mask, chunk_size=args.chunk_size, robust=robust,
                   camera=camera if perspective else None, distributed=job,
-                  model_tolerance=args.model_tolerance)
-        if robust and args.map == "auto":  # as the fit's inner solves: one compilation
-            from .fit import FIT_ROBUST_OPTIONS
-
-            kw.update(FIT_ROBUST_OPTIONS)
+                  **solve_options(args, robust, k))
         if per_channel:
             if sat_colour is not None:
                 kw["saturation"] = sat_colour

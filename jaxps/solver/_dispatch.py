@@ -167,8 +167,8 @@ def _whole(rmap, lights, images, mask, imax, threshold, saturation, n_iter, refi
     if isinstance(saturation, str):  # "auto"
         saturation = auto_saturation(peak, n_peak, n_valid, images.shape[0])
     out = _chunk(rmap, lights, images, mask, imax, threshold, saturation,
-                 jnp.asarray(jnp.inf, images.dtype), jnp.asarray(model_tol, images.dtype),
-                 n_iter, refine_steps, opts, min_lights, views=views)
+                 jnp.asarray(jnp.inf, images.dtype), model_tol, n_iter, refine_steps, opts,
+                 min_lights, views=views)
     return assemble(out, shape, backend, imax is not None)
 
 

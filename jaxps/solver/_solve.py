@@ -258,7 +258,8 @@ def solve(
         ambiguity_angle_deg=ambiguity_angle_deg, ambiguity_rtol=ambiguity_rtol,
         identifiability_tol=identifiability_tol, loss=loss, robust_scale=robust_scale,
         robust=robust, robust_threshold=robust_threshold, robust_passes=robust_passes,
-        robust_scale_from=robust_scale_from, refine=bool(refine_steps), differentiable=traced, max_steps=int(max_steps),
+        robust_scale_from=robust_scale_from, refine=bool(refine_steps), differentiable=traced,
+        max_steps=int(max_steps),
     )
     # The iteration counts are traced (one compilation for any count); cached device
     # scalars outside transformations (creating one is an eager dispatch per call).
