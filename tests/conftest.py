@@ -16,10 +16,48 @@ import os
 # depend on what is in it (test_cli checks the cache itself, in a directory of its own).
 os.environ.setdefault("JAXPS_NO_COMPILATION_CACHE", "1")
 
+import atexit  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+
+def _session_compilation_cache() -> str | None:
+    """A persistent compilation cache of this test session only: a fresh temporary directory,
+    removed at exit (``JAXPS_TEST_CACHE=0`` turns it off).
+
+    The suite compiles the same programs again and again: `_release_compiled_code` drops
+    every executable after each module, and modules rebuild the same solver chunks (the
+    pixel counts are bucketed). With the cache, XLA's compilation of a program compiled
+    before in the session is loaded from disk instead. It starts empty, so no test depends
+    on an earlier session. Only the compiled code is cached: jaxps' store of the traced
+    solver ([`jaxps.solver._exported`], which the command line uses) stays off in this
+    directory, so every solve is traced as without a cache (the tests that count traces or
+    spy on the traced code see it) and runs the plain `jax.jit` path of the API. Tests of
+    the cache itself set a directory of their own and restore this one."""
+    if os.environ.get("JAXPS_TEST_CACHE", "1").strip() in ("", "0"):
+        return None
+    from jaxps.solver import _exported
+
+    path = tempfile.mkdtemp(prefix="jaxps-test-xla-cache-")
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    stored_dir = _exported._cache_dir
+
+    def outside_the_session():
+        return None if jax.config.jax_compilation_cache_dir == path else stored_dir()
+
+    _exported._cache_dir = outside_the_session
+    return path
+
+
+SESSION_CACHE = _session_compilation_cache()
 
 
 @pytest.fixture(params=["float32", "float64"])

@@ -16,6 +16,7 @@ from jaxps.fit._family import (
     shared_family_map,
 )
 from jaxps.fit._params import Packer
+from jaxps.solver import _exported
 
 FAMILY_MAPS = {
     "torrance-sparrow": lambda: rf.three_lobed(rf.TorranceSparrowLobe(0.8, 3.1), 0.4, 0.02),
@@ -94,8 +95,8 @@ def test_each_family_keeps_its_transform():
 def test_auto_map_compiles_one_solver_for_the_three_families():
     """The three families' robust inner solves trace the solver core once (before: three
     times), and the results carry each family's own map and parameter names."""
-    if jax.config.jax_compilation_cache_dir:
-        pytest.skip("a persistent cache may load the solver without tracing it")
+    if _exported._cache_dir() is not None:
+        pytest.skip("a stored solver may be loaded without tracing it")
     lights = np.asarray(jaxps.lights.dome(12, max_zenith_deg=45))
     s = jaxps.surfaces.sphere(20)
     truth = rf.three_lobed(rf.TorranceSparrowLobe(1.0, 3.0), 0.5, 0.0)

@@ -290,8 +290,7 @@ def test_stored_chunk_function_is_loaded_without_tracing(rig8, tmp_path, monkeyp
     finally:
         jax.config.update("jax_compilation_cache_dir", old)
         compilation_cache.reset_cache()
-    assert _exported._cache_dir() == (None if old is None else
-                                      _exported.Path(old) / "jaxps-exported")
+    assert jax.config.jax_compilation_cache_dir == old
 
 
 def test_new_image_sizes_and_rigs_reuse_the_compilation():
