@@ -125,17 +125,21 @@ def _noise(noise_image, results, noise_std):
 
 
 def _select(results, choice):
-    """The fields of ``results`` (same shapes) taken per pixel from ``results[choice]``."""
+    """The fields of ``results`` (same shapes) taken per pixel from ``results[choice]``
+    (``choice (*S)`` a NumPy array). Selected in NumPy, then put back on the device: with
+    ``jnp.where`` every field of every new image shape compiled a small function of its
+    own (~9 per shape, ~0.45 s on a cold ``jaxps solve --map auto``)."""
     def pick(*leaves):
-        out = leaves[0]
+        out = np.asarray(leaves[0])
         for j, leaf in enumerate(leaves[1:], 1):
+            leaf = np.asarray(leaf)
             c = choice == j
             if leaf.shape[: c.ndim] == c.shape:  # (*S) or (*S, 3)
                 c = c.reshape(c.shape + (1,) * (leaf.ndim - c.ndim))
             else:  # inliers (K, *S)
                 c = c[None]
-            out = jnp.where(c, leaf, out)
-        return out
+            out = np.where(c, leaf, out)
+        return jnp.asarray(out)
 
     return jax.tree_util.tree_map(pick, *results)
 
@@ -239,6 +243,7 @@ def solve_models(
         choice = np.where(better, j, choice).astype(np.int8)
         best = np.where(better, scores[j], best)
         best_ok = np.where(better, ok_j, best_ok)
-    choice = jnp.asarray(choice.reshape(shape))
+    choice = choice.reshape(shape)
     out = _select(results, choice)
-    return eqx.tree_at(lambda r: r.model, out, choice, is_leaf=lambda x: x is None)
+    return eqx.tree_at(lambda r: r.model, out, jnp.asarray(choice),
+                       is_leaf=lambda x: x is None)

@@ -50,7 +50,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
 
 from ..camera import Camera
-from ..lights import is_concrete, validate
+from ..lights import is_concrete
 from ..reflectance import AbstractReflectanceMap
 from . import _options
 from . import _validate as valid
@@ -234,7 +234,7 @@ def solve(
             f"solve: rmap must be a jaxps reflectance map, got {type(rmap).__name__}; "
             "e.g. jaxps.reflectance.tagare_eq12()"
         )
-    images, lights, shape, mask_flat, imax_flat, dtype = _prepare(images, lights, imax, mask)
+    images, lights, shape, mask_flat, imax_flat, dtype = valid.inputs(images, lights, imax, mask)
     views = valid.views(camera, shape, dtype, views)  # (N, 3), or None: orthographic
     thr = valid.threshold("shadow_threshold", shadow_threshold, allow_zero=True)
     sat_mask = valid.saturation_mask(saturation, images, lights.shape[0], shape)
@@ -292,53 +292,6 @@ def solve(
         int(min_lights), shape, backend, chunk_size, progress, devices, dtype,
         None if views is None else np.asarray(views), distributed, sink, model_tol=tol,
     )
-
-
-def _prepare(images, lights, imax, mask):
-    """Validate the inputs: ``(images, lights, shape, mask_flat, imax_flat, dtype)``. Images stay
-    where they are (a NumPy array is not converted here: the chunks are); their dtype is a
-    float dtype JAX can hold."""
-    if not isinstance(images, np.ndarray | jax.Array | AbstractPixelSource):
-        images = np.asarray(images)
-    floating = jnp.issubdtype(images.dtype, jnp.floating)
-    if not floating and not (jnp.issubdtype(images.dtype, jnp.integer)
-                             and images.dtype != bool):
-        raise ValueError(f"solve: images must be a numeric array (float or integer), got "
-                         f"dtype {images.dtype}")
-    dtype = jnp.dtype(jax.dtypes.canonicalize_dtype(
-        images.dtype if floating else jnp.result_type(float)))
-    if isinstance(images, jax.Array) and images.dtype != dtype:
-        images = images.astype(dtype)
-    lights = validate(lights, min_lights=3).astype(dtype)
-    k = lights.shape[0]
-    if images.ndim < 2 or images.shape[0] != k:
-        raise ValueError(
-            f"solve: images must have shape (K, H, W) or (K, N) with K = {k} (one image per "
-            f"light), got {tuple(images.shape)}"
-        )
-    shape = tuple(images.shape[1:])
-    if is_concrete(lights):
-        valid.check_rig(np.asarray(lights, dtype=float))
-    mask_flat = None
-    if mask is not None:
-        mask = valid.boolean_mask(mask)
-        if tuple(mask.shape) != shape:
-            raise ValueError(f"solve: mask shape {tuple(mask.shape)} != image shape {shape}")
-        mask_flat = mask.reshape(-1)
-    imax_flat = None
-    if imax is not None:
-        imax_arr = jnp.asarray(imax, dtype)
-        if imax_arr.ndim and imax_arr.shape != shape:
-            raise ValueError(
-                f"solve: imax must be a scalar or have the pixel shape {shape}, got "
-                f"{tuple(imax_arr.shape)}"
-            )
-        if is_concrete(imax_arr):
-            iv = np.asarray(imax_arr)
-            if not np.all(np.isfinite(iv)) or np.any(iv <= 0):
-                raise ValueError("solve: a given imax must be finite and > 0 everywhere")
-        imax_flat = jnp.broadcast_to(imax_arr, shape).reshape(-1)
-    return images, lights, shape, mask_flat, imax_flat, dtype
 
 
 def _under_transformation() -> bool:

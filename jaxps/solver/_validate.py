@@ -8,9 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..camera import pixel_views
-from ..lights import is_concrete
+from ..lights import is_concrete, validate
+from ._stream import AbstractPixelSource
 
-__all__ = ["MIN_RIG_CONDITION", "check_rig", "boolean_mask", "integer", "threshold",
+__all__ = ["MIN_RIG_CONDITION", "inputs", "check_rig", "boolean_mask", "integer", "threshold",
            "saturation", "check_devices"]
 
 #: The smallest ratio of the light matrix's singular values ``s_min / s_max`` accepted: a
@@ -166,3 +167,52 @@ def views(camera, shape, dtype, views=None):
         return v.reshape(-1, 3)
     v = pixel_views(camera, shape, dtype, "solve", "images of shape (K, H, W)")
     return None if v is None else v.reshape(-1, 3)
+
+
+def inputs(images, lights, imax, mask):
+    """Validate `jaxps.solve`'s inputs: ``(images, lights, shape, mask_flat, imax_flat,
+    dtype)``. Images stay where they are (a NumPy array is not converted here: the chunks
+    are); their dtype is a float dtype JAX can hold. Raises ``ValueError`` for a
+    non-numeric stack, lights that are not a rig, images that are not ``(K, *S)``, a mask or
+    an ``imax`` of another shape, or an ``imax`` that is not finite and positive."""
+    if not isinstance(images, np.ndarray | jax.Array | AbstractPixelSource):
+        images = np.asarray(images)
+    floating = jnp.issubdtype(images.dtype, jnp.floating)
+    if not floating and not (jnp.issubdtype(images.dtype, jnp.integer)
+                             and images.dtype != bool):
+        raise ValueError(f"solve: images must be a numeric array (float or integer), got "
+                         f"dtype {images.dtype}")
+    dtype = jnp.dtype(jax.dtypes.canonicalize_dtype(
+        images.dtype if floating else jnp.result_type(float)))
+    if isinstance(images, jax.Array) and images.dtype != dtype:
+        images = images.astype(dtype)
+    lights = validate(lights, min_lights=3).astype(dtype)
+    k = lights.shape[0]
+    if images.ndim < 2 or images.shape[0] != k:
+        raise ValueError(
+            f"solve: images must have shape (K, H, W) or (K, N) with K = {k} (one image per "
+            f"light), got {tuple(images.shape)}"
+        )
+    shape = tuple(images.shape[1:])
+    if is_concrete(lights):
+        check_rig(np.asarray(lights, dtype=float))
+    mask_flat = None
+    if mask is not None:
+        mask = boolean_mask(mask)
+        if tuple(mask.shape) != shape:
+            raise ValueError(f"solve: mask shape {tuple(mask.shape)} != image shape {shape}")
+        mask_flat = mask.reshape(-1)
+    imax_flat = None
+    if imax is not None:
+        imax_arr = jnp.asarray(imax, dtype)
+        if imax_arr.ndim and imax_arr.shape != shape:
+            raise ValueError(
+                f"solve: imax must be a scalar or have the pixel shape {shape}, got "
+                f"{tuple(imax_arr.shape)}"
+            )
+        if is_concrete(imax_arr):
+            iv = np.asarray(imax_arr)
+            if not np.all(np.isfinite(iv)) or np.any(iv <= 0):
+                raise ValueError("solve: a given imax must be finite and > 0 everywhere")
+        imax_flat = jnp.broadcast_to(imax_arr, shape).reshape(-1)
+    return images, lights, shape, mask_flat, imax_flat, dtype
