@@ -93,3 +93,39 @@ def test_solve_models_reports_one_progress_over_all_solves():
 def test_solve_models_refuses_bad_input(maps, kwargs, error, match):
     with pytest.raises(error, match=match):
         jaxps.solve_models(np.ones((12, 4, 4), np.float32), LIGHTS, maps, **kwargs)
+
+
+def test_consensus_scores_share_one_compilation_across_sizes_and_chunks(monkeypatch):
+    """Images smaller than a scoring chunk are padded to a bucket (1024 · 4ʲ pixels), so
+    sizes within one bucket trace the scoring once; chunking and padding leave every score
+    as it was."""
+    from jaxps.solver import _choose
+
+    assert [_choose._score_size(n) for n in (1, 1024, 1025, 4097, 16384, 10**6)] == \
+        [1024, 1024, 4096, 16384, 16384, 16384]
+    traced = []
+
+    def profile(x):  # runs when the scoring is traced, not when a compiled call runs
+        traced.append(1)
+        return jnp.maximum(x, 0.0) ** 8
+
+    rmap = rf.MLobedMap((rf.CustomLobe(1.0, profile), rf.NormalLobe(0.5)), 0.0)
+    s = jaxps.surfaces.sphere(30)
+    images = np.asarray(jaxps.render(s.normals, LIGHTS, rmap, imax=1.0, mask=s.mask))
+    res = jaxps.solve(images, LIGHTS, rmap, mask=s.mask, multistart=False)
+    flat = images.reshape(len(LIGHTS), -1)
+
+    def scores(n):
+        part = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape(-1, *a.shape[2:])[:n]
+                                      if a.ndim >= 2 and a.shape[:2] == (30, 30) else a, res)
+        return _choose.consensus_scores(flat[:, :n], LIGHTS, rmap, part, threshold=1e-3,
+                                        level=np.inf, sigma=1e-3)
+
+    full = scores(900)
+    traced.clear()
+    np.testing.assert_array_equal(scores(700), full[:700])
+    assert not traced  # 700 and 900 pixels: one bucket, no new trace
+    monkeypatch.setattr(_choose, "_SCORE_CHUNK", 256)  # 900 px in four chunks, the last padded
+    np.testing.assert_allclose(scores(900), full, rtol=1e-6, atol=1e-7)
+    solved = np.isfinite(full)
+    assert solved.sum() == s.mask.sum() and np.all(full[solved] < 0.5)

@@ -50,8 +50,20 @@ __all__ = ["solve_models", "consensus_scores", "score_solutions", "CHOICE_MARGIN
 #: A later map replaces an earlier one's solution only if its consensus score is lower by more
 #: than this many outliers (module docs).
 CHOICE_MARGIN = 1.0
-#: Pixels per compiled scoring call (one compilation for any image size).
+#: Pixels per compiled scoring call: images of more pixels are scored in chunks of this
+#: size, smaller ones in the smallest `_SCORE_BUCKET` · 4ʲ that holds them (padded), so that
+#: a few compilations serve every image size (before, each size below the chunk compiled its
+#: own: ~0.2 s per map and new size).
 _SCORE_CHUNK = 16384
+_SCORE_BUCKET = 1024
+
+
+def _score_size(n: int) -> int:
+    """Pixels of the compiled scoring call for ``n`` pixels (`_SCORE_CHUNK`)."""
+    size = _SCORE_BUCKET
+    while size < n and size < _SCORE_CHUNK:
+        size *= 4
+    return min(size, _SCORE_CHUNK)
 
 
 @eqx.filter_jit
@@ -80,7 +92,7 @@ def consensus_scores(images, lights, rmap, result: SolveResult, *, threshold, le
     ``threshold``, ``level``: the shadow threshold and the saturation level (``inf``: none;
     flagged observations marked above it, `jaxps.solver._observations.mark_saturated`);
     ``sigma``: the noise scale, a float or ``(N,)``; ``views``: ``(N, 3)`` unit view vectors
-    or ``None``. In compiled chunks of `_SCORE_CHUNK` pixels."""
+    or ``None``. In compiled chunks of `_score_size` pixels."""
     images = np.asarray(images)
     k, n = images.shape
     dtype = images.dtype
@@ -89,7 +101,7 @@ def consensus_scores(images, lights, rmap, result: SolveResult, *, threshold, le
     sigma = np.broadcast_to(np.asarray(sigma, dtype), (n,))
     lights = jnp.asarray(lights, dtype)
     threshold, level = jnp.asarray(threshold, dtype), jnp.asarray(level, dtype)
-    size = min(_SCORE_CHUNK, max(n, 1))
+    size = _score_size(n)
     out = np.empty(n, np.float64)
     for lo in range(0, n, size):
         hi = min(lo + size, n)
