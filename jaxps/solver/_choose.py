@@ -139,8 +139,8 @@ def _noise(noise_image, results, noise_std):
 def _select(results, choice):
     """The fields of ``results`` (same shapes) taken per pixel from ``results[choice]``
     (``choice (*S)`` a NumPy array). Selected in NumPy, then put back on the device: with
-    ``jnp.where`` every field of every new image shape compiled a small function of its
-    own (~9 per shape, ~0.45 s on a cold ``jaxps solve --map auto``)."""
+    ``jnp.where`` every new image shape compiled small functions of its own (measured, two
+    maps and 12 lights: six, ~0.26 s per shape)."""
     def pick(*leaves):
         out = np.asarray(leaves[0])
         for j, leaf in enumerate(leaves[1:], 1):
