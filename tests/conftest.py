@@ -45,6 +45,8 @@ def _session_compilation_cache() -> str | None:
 
     path = tempfile.mkdtemp(prefix="jaxps-test-xla-cache-")
     atexit.register(shutil.rmtree, path, ignore_errors=True)
+    # Set here, not by jaxps.enable_compilation_cache: JAXPS_NO_COMPILATION_CACHE (above, for
+    # the command line's own cache) makes that a no-op.
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -41,7 +41,7 @@ from .._xla import row_reduce
 from ..reflectance import AbstractReflectanceMap
 from . import _validate as valid
 from ._consensus import CONSENSUS_FLOOR, CONSENSUS_SIGMAS
-from ._dispatch import image_levels
+from ._dispatch import bucket_size, image_levels
 from ._observations import mark_saturated, usable
 from ._result import SolveResult
 
@@ -60,10 +60,7 @@ _SCORE_BUCKET = 1024
 
 def _score_size(n: int) -> int:
     """Pixels of the compiled scoring call for ``n`` pixels (`_SCORE_CHUNK`)."""
-    size = _SCORE_BUCKET
-    while size < n and size < _SCORE_CHUNK:
-        size *= 4
-    return min(size, _SCORE_CHUNK)
+    return bucket_size(n, _SCORE_CHUNK, _SCORE_BUCKET)
 
 
 @eqx.filter_jit

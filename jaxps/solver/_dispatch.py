@@ -105,10 +105,10 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     return d
 
 
-def bucket_size(n: int, chunk_size: int) -> int:
-    """The chunk size for ``n`` pixels to solve: the smallest ``MIN_BUCKET · 4ʲ`` that holds
-    them, at most ``chunk_size`` (then the image runs in several chunks)."""
-    b = MIN_BUCKET
+def bucket_size(n: int, chunk_size: int, smallest: int = MIN_BUCKET) -> int:
+    """The chunk size for ``n`` pixels: the smallest ``smallest · 4ʲ`` that holds them, at
+    most ``chunk_size`` (then the image runs in several chunks)."""
+    b = smallest
     while b < n and b < chunk_size:
         b *= 4
     return int(min(b, chunk_size))
